@@ -1,0 +1,1 @@
+"""Agents: one algorithm = frozen config + pure init / act / update."""

@@ -1,0 +1,177 @@
+"""Deep Q-network (Mnih et al. 2013; 2015) with Double DQN (van Hasselt et al. 2016) as an option.
+
+Pure functions over an explicit state; the loops in ``qlearn.loops`` drive them. Float
+hyperparameters (learning rate, gamma, tau, epsilon, ...) are passed at call time as a
+``hyperparams`` dict of arrays, never baked into the compiled program, so a vmap over
+them is a sweep without recompiling. Shapes and counts come from the frozen config.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from qlearn.core import exploration, losses, schedules, targets
+from qlearn.networks.mlp import MLPQNetwork
+from qlearn.replay.uniform import Transition
+
+
+@dataclass(frozen=True)
+class DQNConfig:
+    """Every DQN option, each stated once. Counts are in environment steps.
+
+    Attributes:
+      hidden_sizes: widths of the MLP's hidden layers.
+      learning_rate: Adam step size (> 0).
+      adam_eps: Adam's epsilon (> 0).
+      gamma: discount factor in [0, 1].
+      batch_size: transitions per gradient step (>= 1).
+      buffer_size: replay capacity in transitions (>= batch_size).
+      learning_starts: env steps collected before the first gradient step (>= 0).
+      train_period: env steps between collections' gradient phases (>= 1).
+      num_gradient_steps: gradient steps per train_period (K; >= 1).
+      target_update_period: env steps between target updates (>= 1).
+      tau: target update target <- tau * online + (1 - tau) * target, in (0, 1];
+        1 is the periodic hard copy of Mnih et al., < 1 is Polyak averaging.
+      double_q: online network selects the next action, target network evaluates it.
+      loss: "huber" or "squared".
+      max_grad_norm: global-norm gradient clipping threshold (> 0; inf disables).
+      exploration: "epsilon_greedy" (greedy w.p. 1-eps, each other action eps/(|A|-1)),
+        "epsilon_greedy_mixture" (uniform over all actions w.p. eps) or "boltzmann".
+      epsilon_start, epsilon_end: exploration schedule end points in [0, 1].
+      epsilon_decay_steps: env steps over which epsilon moves from start to end (>= 1).
+      epsilon_schedule: "linear", "exponential" or "constant" (epsilon_start throughout).
+      temperature: Boltzmann temperature (> 0), used when exploration is "boltzmann".
+    """
+
+    hidden_sizes: tuple[int, ...] = (128, 128)
+    learning_rate: float = 1e-3
+    adam_eps: float = 1e-8
+    gamma: float = 0.99
+    batch_size: int = 64
+    buffer_size: int = 50_000
+    learning_starts: int = 1_000
+    train_period: int = 8
+    num_gradient_steps: int = 1
+    target_update_period: int = 500
+    tau: float = 1.0
+    double_q: bool = False
+    loss: str = "huber"
+    max_grad_norm: float = 10.0
+    exploration: str = "epsilon_greedy"
+    epsilon_start: float = 1.0
+    epsilon_end: float = 0.05
+    epsilon_decay_steps: int = 10_000
+    epsilon_schedule: str = "linear"
+    temperature: float = 1.0
+
+
+FLOAT_FIELDS = tuple(
+    f.name for f in dataclasses.fields(DQNConfig) if f.type in ("float", float)
+)
+
+
+def hyperparams(config: DQNConfig) -> dict[str, jax.Array]:
+    """The traced float hyperparameters of ``config`` as float32 scalars."""
+    return {name: jnp.asarray(getattr(config, name), jnp.float32) for name in FLOAT_FIELDS}
+
+
+@struct.dataclass
+class DQNState:
+    params: Any
+    target_params: Any
+    opt_state: Any
+
+
+def _optimizer(hp) -> optax.GradientTransformation:
+    """Global-norm clipping, then Adam; the step size is applied as a traced scale."""
+    return optax.chain(
+        optax.clip_by_global_norm(hp["max_grad_norm"]),
+        optax.scale_by_adam(eps=hp["adam_eps"]),
+        optax.scale(-hp["learning_rate"]),
+    )
+
+
+class DQN:
+    """DQN's pure functions for a given config and number of actions."""
+
+    def __init__(self, config: DQNConfig, num_actions: int):
+        self.config = config
+        self.num_actions = num_actions
+        self.network = MLPQNetwork(num_actions=num_actions, hidden_sizes=config.hidden_sizes)
+
+    def init(self, key, example_obs, hp) -> DQNState:
+        """Fresh parameters (target = online) and optimiser state. example_obs: one obs."""
+        params = self.network.init(key, jnp.asarray(example_obs)[None])
+        return DQNState(params, params, _optimizer(hp).init(params))
+
+    def q_values(self, params, obs):
+        """obs: [batch, *obs_shape] -> [batch, num_actions]."""
+        return self.network.apply(params, obs)
+
+    def exploration_parameter(self, hp, step):
+        """epsilon at ``step`` env steps (or the temperature for Boltzmann)."""
+        c = self.config
+        if c.exploration == "boltzmann":
+            return hp["temperature"]
+        return schedules.make_schedule(
+            c.epsilon_schedule, hp["epsilon_start"], hp["epsilon_end"], c.epsilon_decay_steps
+        )(step)
+
+    def act(self, state: DQNState, hp, key, obs, step):
+        """Exploratory actions for a batch of observations.
+
+        Returns:
+          actions [batch] int32, their behaviour probabilities [batch], and the
+          exploration parameter used.
+        """
+        q = self.q_values(state.params, obs)
+        parameter = self.exploration_parameter(hp, step)
+        probs = jax.vmap(exploration.policy_probs, in_axes=(None, 0, None))(
+            self.config.exploration, q, parameter
+        )
+        keys = jax.random.split(key, obs.shape[0])
+        actions, action_probs = jax.vmap(exploration.sample_action)(keys, probs)
+        return actions, action_probs, parameter
+
+    def greedy_actions(self, params, obs):
+        """argmax_a Q(obs, a) for a batch of observations (lowest index on ties)."""
+        return jnp.argmax(self.q_values(params, obs), axis=-1).astype(jnp.int32)
+
+    def loss(self, params, target_params, batch: Transition):
+        """Mean TD loss of a batch and the TD errors.
+
+        Targets: r + discount * max_a Q_target(s', a), or with double_q
+        r + discount * Q_target(s', argmax_a Q_online(s', a)).
+        """
+        q_tm1 = self.q_values(params, batch.obs)
+        q_t = self.q_values(target_params, batch.next_obs)
+        if self.config.double_q:
+            q_t_selector = self.q_values(params, batch.next_obs)
+            y = jax.vmap(targets.double_q_learning_target)(
+                batch.reward, batch.discount, q_t, q_t_selector
+            )
+        else:
+            y = jax.vmap(targets.q_learning_target)(batch.reward, batch.discount, q_t)
+        td = jax.vmap(targets.td_error)(q_tm1, batch.action, y)
+        return losses.td_loss(td, self.config.loss), td
+
+    def update(self, state: DQNState, hp, batch: Transition):
+        """One gradient step on a batch. Returns (new state, loss)."""
+        (loss, _), grads = jax.value_and_grad(self.loss, has_aux=True)(
+            state.params, state.target_params, batch
+        )
+        updates, opt_state = _optimizer(hp).update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        return DQNState(params, state.target_params, opt_state), loss
+
+    def update_target(self, state: DQNState, hp) -> DQNState:
+        """target <- tau * online + (1 - tau) * target (tau = 1: hard copy)."""
+        target = optax.incremental_update(state.params, state.target_params, hp["tau"])
+        return state.replace(target_params=target)

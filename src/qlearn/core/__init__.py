@@ -1,0 +1,1 @@
+"""Pure math: TD targets, losses, exploration policies and schedules (unbatched; vmap to batch)."""

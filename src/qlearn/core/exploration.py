@@ -1,0 +1,76 @@
+"""Exploration policies over discrete actions, for one state (vmap to batch).
+
+Each ``*_probs`` function gives the full action distribution, so the probability of the
+action taken can be stored with the transition (off-policy corrections need it).
+
+Two epsilon-greedy forms are offered, with distinct names:
+
+* ``epsilon_greedy_probs``: greedy with probability 1 - eps; each OTHER action with
+  probability eps / (|A| - 1). The random draw never lands on the greedy action, so eps
+  is exactly the probability of not acting greedily. This is qlearn's default.
+* ``epsilon_greedy_mixture_probs``: the common variant (DQN, CleanRL, SB3) that draws
+  uniformly over ALL actions with probability eps, so the greedy action has probability
+  1 - eps + eps / |A|.
+
+Ties in Q are broken towards the lowest action index (``jnp.argmax``).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+EXPLORATIONS = ("epsilon_greedy", "epsilon_greedy_mixture", "boltzmann")
+
+
+def greedy_probs(q):
+    """One-hot distribution on argmax q (lowest index on ties). q: [num_actions]."""
+    return jax.nn.one_hot(jnp.argmax(q), q.shape[-1], dtype=q.dtype)
+
+
+def epsilon_greedy_probs(q, epsilon):
+    """pi(a) = 1 - eps for a = argmax q, eps / (|A| - 1) for every other action.
+
+    With a single action the distribution is [1]. q: [num_actions]; epsilon: scalar.
+    """
+    num_actions = q.shape[-1]
+    if num_actions == 1:
+        return jnp.ones_like(q)
+    greedy = greedy_probs(q)
+    other = epsilon / (num_actions - 1)
+    return greedy * (1.0 - epsilon) + (1.0 - greedy) * other
+
+
+def epsilon_greedy_mixture_probs(q, epsilon):
+    """pi(a) = (1 - eps) * [a = argmax q] + eps / |A| (uniform draw may hit the greedy action)."""
+    num_actions = q.shape[-1]
+    return (1.0 - epsilon) * greedy_probs(q) + epsilon / num_actions
+
+
+def boltzmann_probs(q, temperature):
+    """Softmax policy pi(a) = exp(q[a] / T) / sum_b exp(q[b] / T). temperature T > 0."""
+    return jax.nn.softmax(q / temperature)
+
+
+def policy_probs(kind: str, q, parameter):
+    """Dispatch on ``kind`` (static): parameter is eps for the greedy forms, T for boltzmann."""
+    if kind == "epsilon_greedy":
+        return epsilon_greedy_probs(q, parameter)
+    if kind == "epsilon_greedy_mixture":
+        return epsilon_greedy_mixture_probs(q, parameter)
+    if kind == "boltzmann":
+        return boltzmann_probs(q, parameter)
+    raise ValueError(f"exploration: {kind!r} is not one of {EXPLORATIONS}")
+
+
+def sample_action(key, probs):
+    """Draw a ~ probs and return (a, probs[a]).
+
+    Args:
+      key: PRNG key.
+      probs: [num_actions] distribution.
+    Returns:
+      (int32 action, probability of that action).
+    """
+    action = jax.random.choice(key, probs.shape[-1], p=probs)
+    return action.astype(jnp.int32), probs[action]

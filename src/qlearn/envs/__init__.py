@@ -1,0 +1,1 @@
+"""Environments: JAX-native probes and GridWorld, and the id registry."""

@@ -1,0 +1,131 @@
+"""Probe environments whose exact Q-values are known, for testing learning code.
+
+Each is a JAX-native gymnax environment. With discount gamma the true values are:
+
+* ``Probe-Constant``: one action, reward 1, ends after one step. Q = 1.
+* ``Probe-RewardByObs``: obs is -1 or +1 at random, reward = obs, ends after one step.
+  Q(obs) = obs.
+* ``Probe-TwoStep``: obs [1, 0] then [0, 1]; reward 0 then 1; ends after two steps.
+  Q(s0) = gamma, Q(s1) = 1.
+* ``Probe-RewardByAction``: two actions, reward +1 for action 1 and -1 for action 0, ends
+  after one step. Q(a0) = -1, Q(a1) = +1.
+* ``Probe-TimeLimit``: one constant obs, reward 1 every step, never terminates; the time
+  limit truncates every episode after 5 steps. Truncation bootstraps, so
+  Q = 1 / (1 - gamma).
+* ``Probe-Terminate5``: the same, but the episode TERMINATES after 5 steps. The obs does
+  not reveal time, so with squared loss and every step equally often in replay the least
+  squares fixed point is Q = 1 + gamma * (4/5) * Q, i.e. Q = 1 / (1 - 0.8 gamma).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+from gymnax.environments import environment, spaces
+
+
+@struct.dataclass
+class ProbeState(environment.EnvState):
+    time: int
+    sign: jax.Array
+
+
+class ProbeEnv(environment.Environment):
+    """Base class: subclasses set the lengths and define ``_obs`` and ``_reward``."""
+
+    episode_length = 1
+    terminates = True  # False: the episode ends only by the time limit (truncation)
+    obs_size = 1
+    actions = 1
+
+    @property
+    def default_params(self) -> environment.EnvParams:
+        limit = self.episode_length if not self.terminates else 10 * self.episode_length
+        return environment.EnvParams(max_steps_in_episode=limit)
+
+    def _obs(self, state):
+        return jnp.zeros((self.obs_size,), jnp.float32)
+
+    def _reward(self, state, action):
+        return jnp.float32(1.0)
+
+    def step_env(self, key, state, action, params):
+        reward = self._reward(state, action)
+        state = state.replace(time=state.time + 1)
+        terminated = jnp.logical_and(self.terminates, state.time >= self.episode_length)
+        return self._obs(state), state, reward, terminated, {}
+
+    def reset_env(self, key, params):
+        sign = jnp.where(jax.random.bernoulli(key), 1.0, -1.0).astype(jnp.float32)
+        state = ProbeState(time=0, sign=sign)
+        return self._obs(state), state
+
+    def get_obs(self, state, params=None, key=None):
+        return self._obs(state)
+
+    def is_terminated(self, state, params):
+        return jnp.logical_and(self.terminates, state.time >= self.episode_length)
+
+    @property
+    def name(self) -> str:
+        return type(self).__name__
+
+    @property
+    def num_actions(self) -> int:
+        return self.actions
+
+    def action_space(self, params=None):
+        return spaces.Discrete(self.actions)
+
+    def observation_space(self, params):
+        return spaces.Box(-1.0, 1.0, (self.obs_size,), jnp.float32)
+
+
+class ConstantReward(ProbeEnv):
+    pass
+
+
+class RewardByObs(ProbeEnv):
+    def _obs(self, state):
+        return jnp.reshape(state.sign, (1,))
+
+    def _reward(self, state, action):
+        return state.sign
+
+
+class TwoStep(ProbeEnv):
+    episode_length = 2
+    obs_size = 2
+
+    def _obs(self, state):
+        return jax.nn.one_hot(jnp.minimum(state.time, 1), 2, dtype=jnp.float32)
+
+    def _reward(self, state, action):
+        return jnp.where(state.time == 1, 1.0, 0.0).astype(jnp.float32)
+
+
+class RewardByAction(ProbeEnv):
+    actions = 2
+
+    def _reward(self, state, action):
+        return jnp.where(action == 1, 1.0, -1.0).astype(jnp.float32)
+
+
+class TimeLimit(ProbeEnv):
+    episode_length = 5
+    terminates = False
+
+
+class Terminate5(ProbeEnv):
+    episode_length = 5
+
+
+PROBES = {
+    "Probe-Constant": ConstantReward,
+    "Probe-RewardByObs": RewardByObs,
+    "Probe-TwoStep": TwoStep,
+    "Probe-RewardByAction": RewardByAction,
+    "Probe-TimeLimit": TimeLimit,
+    "Probe-Terminate5": Terminate5,
+}

@@ -1,0 +1,1 @@
+"""Training loops: the only code that touches an environment API."""

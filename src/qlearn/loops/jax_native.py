@@ -1,0 +1,356 @@
+"""The whole training run on JAX-native (gymnax) environments as one compiled program.
+
+``make_train(agent_config, train_config)`` returns a ``Trainer``; ``trainer(key)`` runs
+every chunk in one ``lax.scan`` and ``jax.jit(jax.vmap(trainer))`` trains many seeds at
+once. ``trainer.init`` and ``trainer.chunk`` expose the same run in pieces: one chunk is
+``eval_period`` env steps followed by a greedy evaluation, so a host driver (``run``)
+can update a progress bar and write metrics between chunks.
+
+Structure of one iteration (``num_envs * collect_steps`` env steps):
+  collect ``collect_steps`` vectorised steps with the exploration policy -> replay add ->
+  (after ``learning_starts``) ``num_gradient_steps`` gradient steps per ``train_period``
+  env steps -> target update when the step counter crosses a multiple of
+  ``target_update_period``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from qlearn.agents import dqn
+from qlearn.envs import registry
+from qlearn.errors import ConfigError
+from qlearn.replay import uniform
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """How a run is driven. Counts are in environment steps.
+
+    Attributes:
+      env: environment id (see ``qlearn.envs.registry.known_ids``).
+      num_envs: parallel environments stepped together (>= 1).
+      total_steps: env steps of the run, summed over the parallel envs; a multiple of
+        eval_period.
+      eval_period: env steps between greedy evaluations (one chunk); a multiple of the
+        iteration size num_envs * max(1, train_period // num_envs).
+      num_eval_episodes: greedy episodes per evaluation (>= 1).
+      num_heldout_states: states collected by a uniform random policy before learning,
+        on which the mean max-Q is tracked (Mnih et al. 2013) (>= 1).
+      seed: base seed; seed i of a run uses the i-th split of PRNGKey(seed).
+      num_seeds: seeds trained at once with vmap (>= 1).
+    """
+
+    env: str = "CartPole-v1"
+    num_envs: int = 4
+    total_steps: int = 50_000
+    eval_period: int = 2_000
+    num_eval_episodes: int = 10
+    num_heldout_states: int = 512
+    seed: int = 0
+    num_seeds: int = 1
+
+
+def _require(ok: bool, field: str, value, allowed: str):
+    if not ok:
+        raise ConfigError(field, value, allowed)
+
+
+def validate(agent: dqn.DQNConfig, run: TrainConfig) -> None:
+    """Check every field before anything is built or compiled; raises ConfigError."""
+    from qlearn.core.exploration import EXPLORATIONS
+    from qlearn.core.losses import LOSSES
+    from qlearn.core.schedules import SCHEDULES
+
+    _require(run.env in registry.known_ids(), "env", run.env,
+             f"unknown environment; allowed: {', '.join(registry.known_ids())}")
+    for name in ("num_envs", "total_steps", "eval_period", "num_eval_episodes",
+                 "num_heldout_states", "num_seeds"):
+        value = getattr(run, name)
+        _require(isinstance(value, int) and value >= 1, name, value, "must be an integer >= 1")
+    _require(isinstance(run.seed, int) and run.seed >= 0, "seed", run.seed,
+             "must be an integer >= 0")
+    for name in ("batch_size", "buffer_size", "train_period", "num_gradient_steps",
+                 "target_update_period", "epsilon_decay_steps"):
+        value = getattr(agent, name)
+        _require(isinstance(value, int) and value >= 1, name, value, "must be an integer >= 1")
+    _require(isinstance(agent.learning_starts, int) and agent.learning_starts >= 0,
+             "learning_starts", agent.learning_starts, "must be an integer >= 0")
+    _require(len(agent.hidden_sizes) >= 1 and all(isinstance(w, int) and w >= 1
+                                                   for w in agent.hidden_sizes),
+             "hidden_sizes", agent.hidden_sizes, "must be one or more integers >= 1")
+    _require(agent.buffer_size >= agent.batch_size, "buffer_size", agent.buffer_size,
+             f"must be >= batch_size ({agent.batch_size})")
+    _require(agent.buffer_size >= run.num_envs, "buffer_size", agent.buffer_size,
+             f"must be >= num_envs ({run.num_envs})")
+    for name in ("learning_rate", "adam_eps", "temperature", "max_grad_norm"):
+        value = getattr(agent, name)
+        _require(_is_number(value) and value > 0, name, value, "must be > 0")
+    for name in ("gamma", "epsilon_start", "epsilon_end"):
+        value = getattr(agent, name)
+        _require(_is_number(value) and 0.0 <= value <= 1.0, name, value, "must be in [0, 1]")
+    _require(_is_number(agent.tau) and 0.0 < agent.tau <= 1.0, "tau", agent.tau,
+             "must be in (0, 1]")
+    _require(agent.loss in LOSSES, "loss", agent.loss, f"allowed: {', '.join(LOSSES)}")
+    _require(agent.exploration in EXPLORATIONS, "exploration", agent.exploration,
+             f"allowed: {', '.join(EXPLORATIONS)}")
+    _require(agent.epsilon_schedule in SCHEDULES, "epsilon_schedule", agent.epsilon_schedule,
+             f"allowed: {', '.join(SCHEDULES)}")
+    if agent.epsilon_schedule == "exponential":
+        _require(agent.epsilon_end > 0, "epsilon_end", agent.epsilon_end,
+                 "must be > 0 for an exponential schedule")
+        _require(agent.epsilon_start > 0, "epsilon_start", agent.epsilon_start,
+                 "must be > 0 for an exponential schedule")
+    if agent.train_period >= run.num_envs:
+        _require(agent.train_period % run.num_envs == 0, "train_period", agent.train_period,
+                 f"must be a multiple of num_envs ({run.num_envs}) or divide it")
+    else:
+        _require(run.num_envs % agent.train_period == 0, "train_period", agent.train_period,
+                 f"must be a multiple of num_envs ({run.num_envs}) or divide it")
+    step = iteration_steps(agent, run)
+    _require(run.eval_period % step == 0, "eval_period", run.eval_period,
+             f"must be a multiple of num_envs * max(1, train_period // num_envs) = {step}")
+    _require(run.total_steps % run.eval_period == 0, "total_steps", run.total_steps,
+             f"must be a multiple of eval_period ({run.eval_period})")
+    env, env_params = registry.make(run.env)
+    registry.discrete_action_count(env, env_params, run.env)
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and not math.isnan(value)
+
+
+def iteration_steps(agent: dqn.DQNConfig, run: TrainConfig) -> int:
+    """Env steps per loop iteration: one collection window and its gradient steps."""
+    return run.num_envs * max(1, agent.train_period // run.num_envs)
+
+
+@struct.dataclass
+class Runner:
+    """Everything the run carries from one iteration to the next (per seed)."""
+
+    agent: dqn.DQNState
+    buffer: uniform.ReplayBuffer
+    env_state: Any
+    obs: jax.Array  # [num_envs, *obs_shape]
+    key: jax.Array
+    step: jax.Array  # env steps so far (int32)
+    episode_return: jax.Array  # [num_envs] running return of the current episodes
+    heldout_obs: jax.Array  # [num_heldout_states, *obs_shape]
+    # Accumulators, reset at the start of every chunk.
+    finished_return_sum: jax.Array
+    finished_count: jax.Array
+    loss_sum: jax.Array
+    loss_count: jax.Array
+
+
+class Trainer:
+    """A compiled-friendly DQN run on a gymnax environment. See the module docstring."""
+
+    def __init__(self, agent_config: dqn.DQNConfig, train_config: TrainConfig,
+                 env=None, env_params=None):
+        if env is None:
+            env, env_params = registry.make(train_config.env)
+        self.env, self.env_params = env, env_params
+        self.agent_config, self.train_config = agent_config, train_config
+        num_actions = registry.discrete_action_count(env, env_params, train_config.env)
+        self.agent = dqn.DQN(agent_config, num_actions)
+        self.collect_steps = max(1, agent_config.train_period // train_config.num_envs)
+        self.iteration_steps = train_config.num_envs * self.collect_steps
+        self.updates_per_iteration = agent_config.num_gradient_steps * max(
+            1, self.iteration_steps // agent_config.train_period)
+        self.iterations_per_chunk = train_config.eval_period // self.iteration_steps
+        self.num_chunks = train_config.total_steps // train_config.eval_period
+
+    # ----- environment helpers ------------------------------------------------------
+    def _reset(self, key, n):
+        return jax.vmap(self.env.reset, in_axes=(0, None))(jax.random.split(key, n),
+                                                            self.env_params)
+
+    def _step(self, key, env_state, actions):
+        keys = jax.random.split(key, actions.shape[0])
+        return jax.vmap(self.env.step, in_axes=(0, 0, 0, None))(
+            keys, env_state, actions, self.env_params)
+
+    def _collect_heldout(self, key):
+        """Observations visited by a uniform random policy (Mnih et al. 2013's held-out set)."""
+        n_envs = self.train_config.num_envs
+        n_steps = -(-self.train_config.num_heldout_states // n_envs)
+        key, reset_key = jax.random.split(key)
+        obs, env_state = self._reset(reset_key, n_envs)
+
+        def step(carry, step_key):
+            obs, env_state = carry
+            act_key, env_key = jax.random.split(step_key)
+            actions = jax.random.randint(act_key, (n_envs,), 0, self.agent.num_actions)
+            next_obs, env_state, *_ = self._step(env_key, env_state, actions)
+            return (next_obs, env_state), obs
+
+        _, visited = jax.lax.scan(step, (obs, env_state), jax.random.split(key, n_steps))
+        visited = visited.reshape((-1,) + visited.shape[2:])
+        return visited[: self.train_config.num_heldout_states]
+
+    # ----- the run -------------------------------------------------------------------
+    def init(self, key, hp=None) -> Runner:
+        """Fresh runner for one seed: parameters, empty replay, reset envs, held-out set."""
+        hp = dqn.hyperparams(self.agent_config) if hp is None else hp
+        key, agent_key, reset_key, heldout_key = jax.random.split(key, 4)
+        obs, env_state = self._reset(reset_key, self.train_config.num_envs)
+        agent_state = self.agent.init(agent_key, obs[0], hp)
+        example = uniform.Transition(
+            obs=obs[0], action=jnp.int32(0), reward=jnp.float32(0), discount=jnp.float32(0),
+            next_obs=obs[0], action_prob=jnp.float32(0))
+        zero = jnp.zeros((), jnp.float32)
+        return Runner(
+            agent=agent_state,
+            buffer=uniform.init(example, self.agent_config.buffer_size),
+            env_state=env_state, obs=obs, key=key, step=jnp.zeros((), jnp.int32),
+            episode_return=jnp.zeros((self.train_config.num_envs,), jnp.float32),
+            heldout_obs=self._collect_heldout(heldout_key),
+            finished_return_sum=zero, finished_count=zero, loss_sum=zero, loss_count=zero)
+
+    def _vector_step(self, hp, runner: Runner) -> Runner:
+        key, act_key, env_key = jax.random.split(runner.key, 3)
+        actions, action_probs, _ = self.agent.act(runner.agent, hp, act_key, runner.obs,
+                                                  runner.step)
+        next_obs, env_state, reward, terminated, truncated, info = self._step(
+            env_key, runner.env_state, actions)
+        reward = reward.astype(jnp.float32)
+        discount = hp["gamma"] * (1.0 - terminated.astype(jnp.float32))
+        transition = uniform.Transition(
+            obs=runner.obs, action=actions, reward=reward, discount=discount,
+            next_obs=info["final_observation"], action_prob=action_probs)
+        done = jnp.logical_or(terminated, truncated)
+        episode_return = runner.episode_return + reward
+        return runner.replace(
+            buffer=uniform.add(runner.buffer, transition), env_state=env_state, obs=next_obs,
+            key=key, step=runner.step + self.train_config.num_envs,
+            episode_return=jnp.where(done, 0.0, episode_return),
+            finished_return_sum=runner.finished_return_sum + jnp.sum(
+                jnp.where(done, episode_return, 0.0)),
+            finished_count=runner.finished_count + jnp.sum(done))
+
+    def _learn(self, hp, runner: Runner) -> Runner:
+        def gradient_step(carry, step_key):
+            agent_state, loss_sum = carry
+            batch = uniform.sample(runner.buffer, step_key, self.agent_config.batch_size)
+            agent_state, loss = self.agent.update(agent_state, hp, batch)
+            return (agent_state, loss_sum + loss), None
+
+        key, learn_key = jax.random.split(runner.key)
+        (agent_state, loss_sum), _ = jax.lax.scan(
+            gradient_step, (runner.agent, jnp.zeros((), jnp.float32)),
+            jax.random.split(learn_key, self.updates_per_iteration))
+        return runner.replace(agent=agent_state, key=key, loss_sum=runner.loss_sum + loss_sum,
+                              loss_count=runner.loss_count + self.updates_per_iteration)
+
+    def _iteration(self, hp, runner: Runner) -> Runner:
+        runner = jax.lax.fori_loop(0, self.collect_steps,
+                                   lambda _, r: self._vector_step(hp, r), runner)
+        runner = jax.lax.cond(runner.step >= self.agent_config.learning_starts,
+                              lambda r: self._learn(hp, r), lambda r: r, runner)
+        period = self.agent_config.target_update_period
+        crossed = runner.step // period > (runner.step - self.iteration_steps) // period
+        agent_state = jax.lax.cond(crossed, lambda a: self.agent.update_target(a, hp),
+                                   lambda a: a, runner.agent)
+        return runner.replace(agent=agent_state)
+
+    def evaluate(self, params, key):
+        """Undiscounted returns of ``num_eval_episodes`` greedy episodes. Returns [episodes]."""
+        n = self.train_config.num_eval_episodes
+        key, reset_key = jax.random.split(key)
+        obs, env_state = self._reset(reset_key, n)
+        limit = self.env_params.max_steps_in_episode
+
+        def cond(carry):
+            _, _, done, _, _, t = carry
+            return jnp.logical_and(jnp.logical_not(jnp.all(done)), t < limit)
+
+        def body(carry):
+            obs, env_state, done, returns, key, t = carry
+            key, step_key = jax.random.split(key)
+            actions = self.agent.greedy_actions(params, obs)
+            obs, env_state, reward, terminated, truncated, _ = self._step(step_key, env_state,
+                                                                           actions)
+            returns = returns + jnp.where(done, 0.0, reward)
+            done = done | terminated | truncated
+            return obs, env_state, done, returns, key, t + 1
+
+        carry = (obs, env_state, jnp.zeros((n,), bool), jnp.zeros((n,), jnp.float32), key, 0)
+        return jax.lax.while_loop(cond, body, carry)[3]
+
+    def chunk(self, runner: Runner, hp=None):
+        """``eval_period`` env steps, then a greedy evaluation. Returns (runner, metrics)."""
+        hp = dqn.hyperparams(self.agent_config) if hp is None else hp
+        zero = jnp.zeros((), jnp.float32)
+        runner = runner.replace(finished_return_sum=zero, finished_count=zero,
+                                loss_sum=zero, loss_count=zero)
+        runner = jax.lax.fori_loop(0, self.iterations_per_chunk,
+                                   lambda _, r: self._iteration(hp, r), runner)
+        key, eval_key = jax.random.split(runner.key)
+        returns = self.evaluate(runner.agent.params, eval_key)
+        heldout_q = self.agent.q_values(runner.agent.params, runner.heldout_obs)
+        nan = jnp.float32(jnp.nan)
+        metrics = {
+            "step": runner.step,
+            "eval_return_mean": jnp.mean(returns),
+            "eval_return_std": jnp.std(returns),
+            "train_episode_return": jnp.where(
+                runner.finished_count > 0,
+                runner.finished_return_sum / jnp.maximum(runner.finished_count, 1), nan),
+            "avg_max_q": jnp.mean(jnp.max(heldout_q, axis=-1)),
+            "loss": jnp.where(runner.loss_count > 0,
+                              runner.loss_sum / jnp.maximum(runner.loss_count, 1), nan),
+            "epsilon": self.agent.exploration_parameter(hp, runner.step),
+        }
+        return runner.replace(key=key), metrics
+
+    def __call__(self, key, hp=None):
+        """The whole run as one scan over chunks. Returns (final runner, metrics [num_chunks])."""
+        runner = self.init(key, hp)
+        return jax.lax.scan(lambda r, _: self.chunk(r, hp), runner, None,
+                            length=self.num_chunks)
+
+
+def make_train(agent_config: dqn.DQNConfig, train_config: TrainConfig, env=None,
+               env_params=None) -> Trainer:
+    """Validate both configs and build the run. ``make_train(...)(key)`` trains one seed."""
+    if env is None:
+        validate(agent_config, train_config)
+    return Trainer(agent_config, train_config, env, env_params)
+
+
+def seed_keys(train_config: TrainConfig):
+    """One distinct key per seed, split from PRNGKey(seed)."""
+    return jax.random.split(jax.random.PRNGKey(train_config.seed), train_config.num_seeds)
+
+
+def run(trainer: Trainer, on_chunk: Callable[[dict, float], None] | None = None, hp=None):
+    """Train every seed of ``trainer.train_config`` chunk by chunk on the host.
+
+    ``on_chunk(metrics, elapsed_s)`` is the one callback point for metrics: it receives a
+    dict of numpy arrays of shape [num_seeds] after every chunk.
+
+    Returns:
+      the final Runner (leaves with a leading seed axis) and the list of chunk metrics.
+    """
+    hp = dqn.hyperparams(trainer.agent_config) if hp is None else hp
+    init = jax.jit(jax.vmap(trainer.init, in_axes=(0, None)))
+    chunk = jax.jit(jax.vmap(trainer.chunk, in_axes=(0, None)), donate_argnums=0)
+    start = time.perf_counter()
+    runner = init(seed_keys(trainer.train_config), hp)
+    history = []
+    for _ in range(trainer.num_chunks):
+        runner, metrics = chunk(runner, hp)
+        metrics = jax.device_get(metrics)
+        history.append(metrics)
+        if on_chunk is not None:
+            on_chunk(metrics, time.perf_counter() - start)
+    return runner, history

@@ -1,0 +1,1 @@
+"""Replay buffers as pytrees: init / add / sample, usable under jit and vmap."""
