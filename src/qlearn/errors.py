@@ -19,3 +19,7 @@ class ConfigError(ValueError):
     def as_flag(self) -> str:
         """The same message with the field spelled as a command-line flag."""
         return f"--{self.field.replace('_', '-')}={self.value!r}: {self.allowed}"
+
+
+class RunFolderError(ValueError):
+    """A run folder, metrics file or checkpoint that is missing, corrupt or incompatible."""

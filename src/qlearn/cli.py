@@ -1,0 +1,169 @@
+"""The ``qlearn`` command: train, evaluate, plot.
+
+Every DQNConfig and TrainConfig field is a flag (``learning_rate`` -> ``--learning-rate``;
+``num_seeds`` is ``--seeds``). Bad input is one line on stderr and exit status 2, before
+anything is compiled or written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+from qlearn.errors import ConfigError, RunFolderError
+
+# Field names whose flag is spelled differently.
+_FLAG_NAMES = {"num_seeds": "seeds"}
+_FIELD_NAMES = {flag: field for field, flag in _FLAG_NAMES.items()}
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is a single line."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _flag(field: str) -> str:
+    return "--" + _FLAG_NAMES.get(field, field).replace("_", "-")
+
+
+def _parse_bool(text: str) -> bool:
+    lowered = text.lower()
+    if lowered in ("true", "1", "yes", "on"):
+        return True
+    if lowered in ("false", "0", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"invalid boolean value: {text!r} (use true or false)")
+
+
+def _parse_sizes(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(part) for part in text.replace(" ", "").split(",") if part)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"invalid layer sizes: {text!r} (use comma-separated integers, e.g. 128,128)"
+        ) from None
+
+
+def _add_config_flags(parser: argparse.ArgumentParser, cls, skip=()) -> None:
+    """One flag per dataclass field, typed from its default."""
+    for f in dataclasses.fields(cls):
+        if f.name in skip:
+            continue
+        default = f.default
+        kwargs = dict(dest=f.name, default=None, help=f"(default: {default})")
+        if isinstance(default, bool):
+            kwargs.update(type=_parse_bool, nargs="?", const=True, metavar="BOOL")
+        elif isinstance(default, int):
+            kwargs.update(type=int, metavar="INT")
+        elif isinstance(default, float):
+            kwargs.update(type=float, metavar="FLOAT")
+        elif isinstance(default, tuple):
+            kwargs.update(type=_parse_sizes, metavar="N,N,...")
+        else:
+            kwargs.update(type=str, metavar="STR")
+        parser.add_argument(_flag(f.name), **kwargs)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from qlearn.agents.dqn import DQNConfig
+    from qlearn.loops.jax_native import TrainConfig
+
+    parser = _Parser(prog="qlearn", description="Q-learning on JAX.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    train = sub.add_parser("train", help="train DQN (default: CartPole-v1)")
+    _add_config_flags(train, TrainConfig)
+    _add_config_flags(train, DQNConfig)
+    train.add_argument("--out", type=Path, default=None,
+                       help="run folder (default: runs/dqn-ENV-TIMESTAMP)")
+    train.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+    evaluate = sub.add_parser("evaluate", help="greedy returns of a saved run")
+    evaluate.add_argument("run", type=Path)
+    evaluate.add_argument("--episodes", type=int, default=10)
+    evaluate.add_argument("--seed", type=int, default=1, help="evaluation seed")
+
+    plot = sub.add_parser("plot", help="overlay learning curves of runs")
+    plot.add_argument("runs", type=Path, nargs="+")
+    plot.add_argument("--metric", default="eval_return_mean")
+    plot.add_argument("--out", type=Path, default=Path("learning_curves.png"))
+    return parser
+
+
+def _config_error_line(error: ConfigError) -> str:
+    return f"qlearn: error: {_flag(error.field)}={error.value!r}: {error.allowed}"
+
+
+def _cmd_train(args) -> int:
+    from qlearn import api
+    from qlearn.agents.dqn import DQNConfig
+    from qlearn.loops.jax_native import TrainConfig
+
+    agent_fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(DQNConfig)
+                    if getattr(args, f.name) is not None}
+    train_fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
+                    if getattr(args, f.name) is not None}
+    config = DQNConfig(**agent_fields)
+    agent_config, train_config = api.make_configs(config, **train_fields)
+    out = args.out or Path("runs") / f"dqn-{train_config.env}-{time.strftime('%Y%m%d-%H%M%S')}"
+    if (out / "config.json").exists():
+        raise ConfigError("out", str(out), "already holds a run; choose another folder")
+    api.enable_compilation_cache()
+    options = dataclasses.asdict(train_config)
+    env, seeds = options.pop("env"), options.pop("num_seeds")
+    result = api.train(agent_config, env=env, seeds=seeds, out=out,
+                       progress=not args.no_progress, **options)
+    last = [r for r in result.metrics if r["step"] == result.metrics[-1]["step"]]
+    mean = sum(r["eval_return_mean"] for r in last) / len(last)
+    print(f"final greedy eval return {mean:.1f} (mean over {len(last)} seed(s)) at step "
+          f"{int(last[0]['step'])}; run folder: {out}")
+    return 0
+
+
+def _cmd_evaluate(args) -> int:
+    from qlearn import api
+
+    api.enable_compilation_cache()
+    returns = api.evaluate(args.run, episodes=args.episodes, seed=args.seed)
+    for seed, row in enumerate(returns):
+        print(f"seed {seed}: mean {row.mean():.1f}  std {row.std():.1f}  "
+              f"min {row.min():.1f}  max {row.max():.1f}  ({len(row)} episodes)")
+    print(f"all seeds: mean {returns.mean():.1f}")
+    return 0
+
+
+def _cmd_plot(args) -> int:
+    from qlearn.experiment import plots
+    from qlearn.experiment.run_folder import METRIC_COLUMNS, read_metrics
+
+    if args.metric not in METRIC_COLUMNS[2:]:
+        raise ConfigError("metric", args.metric, f"allowed: {', '.join(METRIC_COLUMNS[2:])}")
+    runs = {str(run): read_metrics(run) for run in args.runs}
+    path = plots.learning_curves(runs, args.out, column=args.metric)
+    print(f"wrote {path}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    commands = {"train": _cmd_train, "evaluate": _cmd_evaluate, "plot": _cmd_plot}
+    try:
+        return commands[args.command](args)
+    except ConfigError as error:
+        print(_config_error_line(error), file=sys.stderr)
+        return 2
+    except RunFolderError as error:
+        print(f"qlearn: error: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("qlearn: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

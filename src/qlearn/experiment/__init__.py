@@ -1,0 +1,1 @@
+"""Run folders: resolved config, metrics (CSV, TensorBoard), checkpoints and figures."""

@@ -1,0 +1,49 @@
+"""Figures of learning curves."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+def _curve(rows: list[dict], column: str):
+    """steps [n] and values [num_seeds, n] from metrics rows."""
+    seeds = sorted({int(r["seed"]) for r in rows})
+    per_seed = [[r for r in rows if int(r["seed"]) == s] for s in seeds]
+    n = min(len(p) for p in per_seed)
+    steps = np.array([r["step"] for r in per_seed[0][:n]])
+    values = np.array([[r[column] for r in p[:n]] for p in per_seed], dtype=float)
+    return steps, values
+
+
+def learning_curves(runs: dict[str, list[dict]], out: Path, column: str = "eval_return_mean",
+                    title: str | None = None) -> Path:
+    """One line per run: the mean over seeds of ``column`` against env steps, with a
+    min-max band over seeds. ``runs`` maps a label to its metrics rows."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    for label, rows in runs.items():
+        steps, values = _curve(rows, column)
+        if values.size == 0:
+            continue
+        mean = np.nanmean(values, axis=0)
+        line, = ax.plot(steps, mean, label=f"{label} (mean of {values.shape[0]} seeds)")
+        if values.shape[0] > 1:
+            ax.fill_between(steps, np.nanmin(values, axis=0), np.nanmax(values, axis=0),
+                            color=line.get_color(), alpha=0.2, linewidth=0)
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel(column.replace("_", " "))
+    if title:
+        ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    out = Path(out)
+    fig.savefig(out)
+    plt.close(fig)
+    return out

@@ -1,0 +1,125 @@
+"""A run folder and what is written into it.
+
+Layout::
+
+    RUN/
+      config.json         resolved configuration (agent, train, format version)
+      metrics.csv         one row per evaluation per seed, appended after every chunk
+      tb/seed_<i>/        TensorBoard event files, one folder per seed
+      checkpoints/final.msgpack   final parameters of every seed (stacked on axis 0)
+      learning_curve.png  mean eval return over seeds with a min-max band
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+from pathlib import Path
+
+from qlearn import __version__
+from qlearn.errors import RunFolderError
+
+FORMAT_VERSION = 1
+METRIC_COLUMNS = ("seed", "step", "eval_return_mean", "eval_return_std", "avg_max_q",
+                  "train_episode_return", "loss", "epsilon", "wall_s")
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Write ``data`` beside ``path`` and rename it into place (never half-written)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def config_dict(algo: str, agent_config, train_config) -> dict:
+    """The resolved configuration as JSON-ready data."""
+    return {
+        "format_version": FORMAT_VERSION,
+        "qlearn_version": __version__,
+        "algo": algo,
+        "train": dataclasses.asdict(train_config),
+        "agent": dataclasses.asdict(agent_config),
+    }
+
+
+def read_config(run_dir: Path) -> dict:
+    """Read RUN/config.json; a missing or corrupt file is a one-line RunFolderError."""
+    path = Path(run_dir) / "config.json"
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise RunFolderError(f"{run_dir}: not a run folder (no config.json)") from None
+    except json.JSONDecodeError as e:
+        raise RunFolderError(f"{path}: corrupt JSON ({e.msg} at line {e.lineno})") from None
+    if data.get("format_version") != FORMAT_VERSION:
+        raise RunFolderError(f"{path}: format_version {data.get('format_version')!r} is not "
+                         f"the supported {FORMAT_VERSION}")
+    return data
+
+
+class RunWriter:
+    """Creates the run folder and streams metrics into it."""
+
+    def __init__(self, run_dir: Path, config: dict, tensorboard: bool = True):
+        self.run_dir = Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        write_atomic(self.run_dir / "config.json", json.dumps(config, indent=2).encode())
+        self.metrics_path = self.run_dir / "metrics.csv"
+        with open(self.metrics_path, "w", newline="") as f:
+            csv.writer(f).writerow(METRIC_COLUMNS)
+        self._tb = None
+        if tensorboard:
+            from tensorboardX import SummaryWriter
+
+            num_seeds = config["train"]["num_seeds"]
+            self._tb = [SummaryWriter(str(self.run_dir / "tb" / f"seed_{i}"))
+                        for i in range(num_seeds)]
+
+    def write_metrics(self, metrics: dict, wall_s: float) -> list[dict]:
+        """Append one row per seed; ``metrics`` holds arrays of shape [num_seeds]."""
+        num_seeds = len(metrics["step"])
+        rows = []
+        for seed in range(num_seeds):
+            row = {"seed": seed, "wall_s": round(wall_s, 3)}
+            for name in METRIC_COLUMNS[1:-1]:
+                row[name] = metrics[name][seed].item()
+            rows.append(row)
+            if self._tb is not None:
+                for name in METRIC_COLUMNS[2:-1]:
+                    value = row[name]
+                    if not math.isnan(value):
+                        self._tb[seed].add_scalar(name, value, row["step"])
+        with open(self.metrics_path, "a", newline="") as f:
+            writer = csv.DictWriter(f, METRIC_COLUMNS)
+            writer.writerows(rows)
+            f.flush()
+        return rows
+
+    def close(self) -> None:
+        for writer in self._tb or []:
+            writer.close()
+
+
+def read_metrics(run_dir: Path) -> list[dict]:
+    """Rows of RUN/metrics.csv with numbers parsed; a clear RunFolderError if unreadable."""
+    path = Path(run_dir) / "metrics.csv"
+    try:
+        with open(path, newline="") as f:
+            reader = csv.DictReader(f)
+            if reader.fieldnames is None or "step" not in reader.fieldnames:
+                raise RunFolderError(f"{path}: not a qlearn metrics file (no 'step' column)")
+            return [{k: float(v) if v not in ("", None) else math.nan for k, v in row.items()}
+                    for row in reader]
+    except FileNotFoundError:
+        raise RunFolderError(f"{run_dir}: no metrics.csv") from None
+    except (TypeError, ValueError) as e:
+        if isinstance(e, RunFolderError):
+            raise
+        raise RunFolderError(f"{path}: corrupt metrics file ({e})") from None
