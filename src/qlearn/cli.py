@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import re
 import sys
 import time
 from pathlib import Path
@@ -21,7 +22,11 @@ _FIELD_NAMES = {flag: field for field, flag in _FLAG_NAMES.items()}
 
 
 class _Parser(argparse.ArgumentParser):
-    """argparse, but a usage error is a single line."""
+    """argparse, but a usage error is a single line, and -1e-3 reads as a number."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
 
     def error(self, message):
         self.exit(2, f"{self.prog}: error: {message}\n")

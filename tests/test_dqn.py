@@ -1,0 +1,118 @@
+"""DQN agent: targets through the networks by hand, target updates, traced hyperparameters,
+jit parity, and distinct seeds."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import qlearn
+from qlearn.agents.dqn import DQN, DQNConfig, hyperparams
+from qlearn.loops.jax_native import TrainConfig, make_train, seed_keys
+from qlearn.replay.uniform import Transition
+
+
+def _linear_params(w, b):
+    """Params of a network with no hidden layer: Q = obs @ w + b."""
+    return {"params": {"Dense_0": {"kernel": jnp.asarray(w, jnp.float32),
+                                   "bias": jnp.asarray(b, jnp.float32)}}}
+
+
+@pytest.fixture
+def linear_agent():
+    # hidden_sizes=() is not a valid user config but gives a linear Q = obs @ W + b,
+    # whose targets are easy to compute by hand.
+    return DQN(dataclasses.replace(DQNConfig(), hidden_sizes=(), loss="squared"), num_actions=2)
+
+
+def _batch():
+    return Transition(obs=jnp.array([[1.0, 0.0], [0.0, 1.0]]), action=jnp.array([0, 1]),
+                      reward=jnp.array([1.0, 0.0]), discount=jnp.array([0.9, 0.0]),
+                      next_obs=jnp.array([[0.0, 1.0], [1.0, 1.0]]),
+                      action_prob=jnp.array([1.0, 1.0]))
+
+
+def test_dqn_loss_by_hand(linear_agent):
+    online = _linear_params([[1.0, 2.0], [3.0, 4.0]], [0.0, 0.0])
+    target = _linear_params([[0.0, 5.0], [2.0, 1.0]], [0.0, 0.0])
+    loss, td = linear_agent.loss(online, target, _batch())
+    # sample 0: q_tm1 = [1, 2], a = 0 -> 1; target net at s' = [2, 1] -> max 2;
+    #           y = 1 + 0.9 * 2 = 2.8; td = 1.8
+    # sample 1: q_tm1 = [3, 4], a = 1 -> 4; discount 0 -> y = 0; td = -4
+    np.testing.assert_allclose(td, [1.8, -4.0], rtol=1e-6)
+    assert float(loss) == pytest.approx((0.5 * 1.8**2 + 0.5 * 16.0) / 2, rel=1e-6)
+
+
+def test_double_dqn_loss_by_hand():
+    agent = DQN(dataclasses.replace(DQNConfig(), hidden_sizes=(), loss="squared",
+                                    double_q=True), num_actions=2)
+    online = _linear_params([[1.0, 2.0], [3.0, 4.0]], [0.0, 0.0])
+    target = _linear_params([[0.0, 5.0], [2.0, 1.0]], [0.0, 0.0])
+    _, td = agent.loss(online, target, _batch())
+    # sample 0: online at s' = [3, 4] selects action 1; target evaluates [2, 1][1] = 1;
+    #           y = 1 + 0.9 * 1 = 1.9; td = 1.9 - 1 = 0.9
+    np.testing.assert_allclose(td, [0.9, -4.0], rtol=1e-6)
+
+
+def test_target_update_hard_copy_and_polyak(linear_agent):
+    hp = hyperparams(linear_agent.config)
+    state = linear_agent.init(jax.random.PRNGKey(0), jnp.zeros(2), hp)
+    online = _linear_params([[1.0, 1.0], [1.0, 1.0]], [1.0, 1.0])
+    zero = _linear_params(np.zeros((2, 2)), np.zeros(2))
+    state = state.replace(params=online, target_params=zero)
+    hard = linear_agent.update_target(state, hp)
+    np.testing.assert_allclose(hard.target_params["params"]["Dense_0"]["kernel"], np.ones((2, 2)))
+    soft = linear_agent.update_target(state, {**hp, "tau": jnp.float32(0.25)})
+    np.testing.assert_allclose(soft.target_params["params"]["Dense_0"]["bias"], [0.25, 0.25])
+
+
+def test_update_is_the_same_with_and_without_jit():
+    agent = DQN(DQNConfig(hidden_sizes=(8,)), num_actions=2)
+    hp = hyperparams(agent.config)
+    state = agent.init(jax.random.PRNGKey(1), jnp.zeros(2), hp)
+    eager_state, eager_loss = agent.update(state, hp, _batch())
+    jit_state, jit_loss = jax.jit(agent.update)(state, hp, _batch())
+    assert float(eager_loss) == pytest.approx(float(jit_loss), rel=1e-6)
+    for a, b in zip(jax.tree_util.tree_leaves(eager_state), jax.tree_util.tree_leaves(jit_state)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+
+
+def test_learning_rate_is_traced_so_a_sweep_does_not_recompile():
+    agent = DQN(DQNConfig(hidden_sizes=(8,)), num_actions=2)
+    hp = hyperparams(agent.config)
+    state = agent.init(jax.random.PRNGKey(1), jnp.zeros(2), hp)
+    step = jax.jit(agent.update)
+    small, _ = step(state, {**hp, "learning_rate": jnp.float32(1e-4)}, _batch())
+    large, _ = step(state, {**hp, "learning_rate": jnp.float32(1e-1)}, _batch())
+    assert step._cache_size() == 1
+    delta_small = jax.tree_util.tree_map(lambda a, b: jnp.abs(a - b).max(), small.params,
+                                         state.params)
+    delta_large = jax.tree_util.tree_map(lambda a, b: jnp.abs(a - b).max(), large.params,
+                                         state.params)
+    assert max(jax.tree_util.tree_leaves(delta_large)) > 100 * max(
+        jax.tree_util.tree_leaves(delta_small))
+
+
+def test_vmapped_seeds_give_different_parameters_and_returns():
+    agent_config = DQNConfig(hidden_sizes=(32,), learning_starts=500, buffer_size=5_000)
+    train_config = TrainConfig(env="CartPole-v1", total_steps=4_000, eval_period=2_000,
+                               num_seeds=3, num_eval_episodes=5, num_heldout_states=16)
+    trainer = make_train(agent_config, train_config)
+    runner, metrics = jax.jit(jax.vmap(trainer, in_axes=(0, None)))(
+        seed_keys(train_config), hyperparams(agent_config))
+    kernels = np.asarray(runner.agent.params["params"]["Dense_0"]["kernel"])
+    assert not np.allclose(kernels[0], kernels[1]) and not np.allclose(kernels[1], kernels[2])
+    returns = np.asarray(metrics["train_episode_return"])  # [seeds, chunks]
+    assert len({tuple(r) for r in returns.round(4)}) == 3
+
+
+def test_api_policy_acts_greedily_on_single_and_batched_observations():
+    result = qlearn.train(DQNConfig(hidden_sizes=(8,), learning_starts=100, buffer_size=500),
+                          env="Probe-RewardByAction", total_steps=2_000, eval_period=1_000,
+                          num_eval_episodes=2, num_heldout_states=4)
+    act = result.policy()
+    assert int(act(jnp.zeros(1))) == 1  # reward +1 for action 1
+    np.testing.assert_array_equal(act(jnp.zeros((3, 1))), [1, 1, 1])
+    assert result.metrics[-1]["eval_return_mean"] == pytest.approx(1.0)
