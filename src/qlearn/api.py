@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -157,7 +158,10 @@ def train(config: DQNConfig | None = None, *, env: str = "CartPole-v1", seeds: i
 
 
 class _ProgressBar:
-    """A Rich progress bar: env steps, steps/s and the latest mean eval return."""
+    """A Rich progress bar: env steps, steps/s since the first chunk, latest mean eval return.
+
+    The first chunk includes compiling, so the rate is measured from its end.
+    """
 
     def __init__(self, total_steps: int):
         from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
@@ -167,21 +171,21 @@ class _ProgressBar:
             TextColumn("[bold]training"), BarColumn(), MofNCompleteColumn(),
             TextColumn("{task.fields[rate]} steps/s"), TextColumn("eval {task.fields[ret]}"),
             TimeElapsedColumn(), transient=False)
-        self.task = self.progress.add_task("train", total=total_steps, rate="-", ret="-")
-        self.start_time = None
+        self.task = self.progress.add_task("train", total=total_steps, rate="-",
+                                           ret="(compiling)")
+        self.first = None  # (step, time) at the end of the first chunk
 
     def start(self):
-        import time
-
         self.progress.start()
-        self.start_time = time.perf_counter()
 
     def update(self, step: int, eval_return: float):
-        import time
-
-        rate = step / max(time.perf_counter() - self.start_time, 1e-9)
-        self.progress.update(self.task, completed=step, rate=f"{rate:,.0f}",
-                             ret=f"{eval_return:.1f}")
+        now = time.perf_counter()
+        if self.first is None:
+            self.first = (step, now)
+            rate = "-"
+        else:
+            rate = f"{(step - self.first[0]) / max(now - self.first[1], 1e-9):,.0f}"
+        self.progress.update(self.task, completed=step, rate=rate, ret=f"{eval_return:.1f}")
 
     def stop(self):
         self.progress.stop()

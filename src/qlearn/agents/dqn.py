@@ -26,6 +26,11 @@ from qlearn.replay.uniform import Transition
 class DQNConfig:
     """Every DQN option, each stated once. Counts are in environment steps.
 
+    The defaults solve CartPole-v1 quickly on a CPU: many cheap environment steps (16
+    envs, see TrainConfig) and few gradient steps (one per 16 env steps), Double DQN,
+    squared loss and a large Adam step. They were chosen by a sweep on CartPole; see the
+    README's benchmark section.
+
     Attributes:
       hidden_sizes: widths of the MLP's hidden layers.
       learning_rate: Adam step size (> 0).
@@ -50,24 +55,24 @@ class DQNConfig:
       temperature: Boltzmann temperature (> 0), used when exploration is "boltzmann".
     """
 
-    hidden_sizes: tuple[int, ...] = (128, 128)
-    learning_rate: float = 1e-3
+    hidden_sizes: tuple[int, ...] = (120, 84)
+    learning_rate: float = 1e-2
     adam_eps: float = 1e-8
     gamma: float = 0.99
-    batch_size: int = 64
-    buffer_size: int = 50_000
-    learning_starts: int = 1_000
-    train_period: int = 8
+    batch_size: int = 128
+    buffer_size: int = 20_000
+    learning_starts: int = 2_048
+    train_period: int = 16
     num_gradient_steps: int = 1
-    target_update_period: int = 500
+    target_update_period: int = 400
     tau: float = 1.0
-    double_q: bool = False
-    loss: str = "huber"
+    double_q: bool = True
+    loss: str = "squared"
     max_grad_norm: float = 10.0
     exploration: str = "epsilon_greedy"
     epsilon_start: float = 1.0
     epsilon_end: float = 0.05
-    epsilon_decay_steps: int = 10_000
+    epsilon_decay_steps: int = 40_000
     epsilon_schedule: str = "linear"
     temperature: float = 1.0
 

@@ -49,8 +49,8 @@ class TrainConfig:
     """
 
     env: str = "CartPole-v1"
-    num_envs: int = 4
-    total_steps: int = 50_000
+    num_envs: int = 16
+    total_steps: int = 100_000
     eval_period: int = 2_000
     num_eval_episodes: int = 10
     num_heldout_states: int = 512
