@@ -58,6 +58,7 @@ def test_evaluate_of_a_missing_run_is_one_line(tmp_path):
 def test_short_run_writes_a_complete_run_folder(tmp_path):
     out = tmp_path / "run"
     proc = qlearn("train", "--total-steps", "2000", "--eval-period", "1000", "--seeds", "2",
+                  "--num-envs", "4",
                   "--learning-starts", "500", "--hidden-sizes", "16,16", "--double-q",
                   "--no-progress", "--out", str(out))
     assert proc.returncode == 0, proc.stderr
@@ -67,7 +68,9 @@ def test_short_run_writes_a_complete_run_folder(tmp_path):
     assert config["train"]["num_seeds"] == 2
     with open(out / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
-    assert [(r["seed"], r["step"]) for r in rows] == [("0", "1000"), ("1", "1000"),
+    # iterations are 4 envs x (16 // 4) steps = 16 env steps: the eval due at 1000 fires at
+    # the first iteration boundary past it, 1008; the last at total_steps
+    assert [(r["seed"], r["step"]) for r in rows] == [("0", "1008"), ("1", "1008"),
                                                        ("0", "2000"), ("1", "2000")]
     for column in ("eval_return_mean", "eval_return_std", "avg_max_q", "loss", "epsilon",
                    "wall_s"):
@@ -80,6 +83,9 @@ def test_short_run_writes_a_complete_run_folder(tmp_path):
     evaluated = qlearn("evaluate", str(out), "--episodes", "3")
     assert evaluated.returncode == 0, evaluated.stderr
     assert "seed 0: mean" in evaluated.stdout and "seed 1: mean" in evaluated.stdout
+    best = qlearn("evaluate", str(out), "--episodes", "3", "--params", "best")
+    assert best.returncode == 0, best.stderr
+    assert (out / "checkpoints" / "best.msgpack").exists()
 
     figure = tmp_path / "both.png"
     plotted = qlearn("plot", str(out), str(out), "--out", str(figure))
@@ -94,6 +100,7 @@ def test_short_run_writes_a_complete_run_folder(tmp_path):
 def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
     out = tmp_path / "run"
     proc = qlearn("train", "--total-steps", "1000", "--eval-period", "1000", "--no-progress",
+                  "--num-envs", "4",
                   "--hidden-sizes", "8", "--out", str(out))
     assert proc.returncode == 0, proc.stderr
     (out / "checkpoints" / "final.msgpack").write_bytes(b"not a checkpoint")

@@ -24,7 +24,8 @@ def _linear_params(w, b):
 def linear_agent():
     # hidden_sizes=() is not a valid user config but gives a linear Q = obs @ W + b,
     # whose targets are easy to compute by hand.
-    return DQN(dataclasses.replace(DQNConfig(), hidden_sizes=(), loss="squared"), num_actions=2)
+    return DQN(dataclasses.replace(DQNConfig(), hidden_sizes=(), loss="squared", double_q=False),
+               num_actions=2)
 
 
 def _batch():
@@ -106,11 +107,15 @@ def test_vmapped_seeds_give_different_parameters_and_returns():
     assert not np.allclose(kernels[0], kernels[1]) and not np.allclose(kernels[1], kernels[2])
     returns = np.asarray(metrics["train_episode_return"])  # [seeds, chunks]
     assert len({tuple(r) for r in returns.round(4)}) == 3
+    # the runner keeps each seed's best evaluation and its parameters
+    np.testing.assert_allclose(runner.best_eval_return,
+                               np.max(metrics["eval_return_mean"], axis=1))
 
 
 def test_api_policy_acts_greedily_on_single_and_batched_observations():
     result = qlearn.train(DQNConfig(hidden_sizes=(8,), learning_starts=100, buffer_size=500),
                           env="Probe-RewardByAction", total_steps=2_000, eval_period=1_000,
+                          num_envs=4,
                           num_eval_episodes=2, num_heldout_states=4)
     act = result.policy()
     assert int(act(jnp.zeros(1))) == 1  # reward +1 for action 1

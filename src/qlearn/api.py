@@ -28,7 +28,8 @@ from qlearn.experiment.run_folder import RunWriter, config_dict, read_config, re
 from qlearn.loops import jax_native
 from qlearn.loops.jax_native import TrainConfig
 
-FINAL_CHECKPOINT = Path("checkpoints") / "final.msgpack"
+CHECKPOINTS = {"final": Path("checkpoints") / "final.msgpack",
+               "best": Path("checkpoints") / "best.msgpack"}
 
 
 def enable_compilation_cache(path: str | None = None) -> None:
@@ -53,7 +54,8 @@ class TrainResult:
     Attributes:
       agent_config, train_config: the resolved configuration.
       metrics: one dict per evaluation per seed (the rows of metrics.csv).
-      params: online-network parameters of every seed, stacked on axis 0.
+      params: final online-network parameters of every seed, stacked on axis 0.
+      best_params: the parameters of each seed's best greedy evaluation.
       run_dir: the run folder, or None when nothing was written.
     """
 
@@ -61,11 +63,21 @@ class TrainResult:
     train_config: TrainConfig
     metrics: list[dict]
     params: Any
+    best_params: Any
     run_dir: Path | None = None
 
-    def policy(self, seed: int = 0) -> Callable:
-        """A jitted greedy policy for one seed: obs [*obs_shape] or [batch, *obs_shape] -> action(s)."""
-        return _greedy_policy(self.agent_config, self.train_config, self.params, seed)
+    def policy(self, seed: int = 0, which: str = "final") -> Callable:
+        """A jitted greedy policy for one seed: obs [*obs_shape] or [batch, *obs_shape] -> action(s).
+
+        ``which``: "final" parameters or those of the "best" evaluation.
+        """
+        return _greedy_policy(self.agent_config, self.train_config,
+                              self._params(which), seed)
+
+    def _params(self, which: str):
+        if which not in CHECKPOINTS:
+            raise ConfigError("which", which, f"allowed: {', '.join(CHECKPOINTS)}")
+        return self.params if which == "final" else self.best_params
 
 
 def _greedy_policy(agent_config, train_config, params, seed):
@@ -147,11 +159,12 @@ def train(config: DQNConfig | None = None, *, env: str = "CartPole-v1", seeds: i
             bar.stop()
         if writer is not None:
             writer.close()
-    params = jax.device_get(runner.agent.params)
-    result = TrainResult(agent_config, train_config, rows, params,
+    params, best_params = jax.device_get((runner.agent.params, runner.best_params))
+    result = TrainResult(agent_config, train_config, rows, params, best_params,
                          Path(out) if out is not None else None)
     if out is not None:
-        checkpoint.save(Path(out) / FINAL_CHECKPOINT, params)
+        checkpoint.save(Path(out) / CHECKPOINTS["final"], params)
+        checkpoint.save(Path(out) / CHECKPOINTS["best"], best_params)
         plots.learning_curves({train_config.env: rows}, Path(out) / "learning_curve.png",
                               title=f"DQN on {train_config.env}")
     return result
@@ -207,8 +220,10 @@ def load(run_dir: str | Path) -> TrainResult:
     jax_native.validate(agent_config, train_config)
     trainer = jax_native.Trainer(agent_config, train_config)
     template = _params_template(trainer)
-    params = checkpoint.load(run_dir / FINAL_CHECKPOINT, template)
-    return TrainResult(agent_config, train_config, read_metrics(run_dir), params, run_dir)
+    params, best_params = (checkpoint.load(run_dir / CHECKPOINTS[which], template)
+                           for which in ("final", "best"))
+    return TrainResult(agent_config, train_config, read_metrics(run_dir), params, best_params,
+                       run_dir)
 
 
 def _params_template(trainer: jax_native.Trainer):
@@ -223,13 +238,15 @@ def _params_template(trainer: jax_native.Trainer):
     return jax.device_get(jax.vmap(one)(keys))
 
 
-def evaluate(run_dir: str | Path, episodes: int = 10, seed: int = 1) -> np.ndarray:
-    """Greedy returns of a saved run's final parameters.
+def evaluate(run_dir: str | Path, episodes: int = 10, seed: int = 1,
+             which: str = "final") -> np.ndarray:
+    """Greedy returns of a saved run's parameters.
 
     Args:
       run_dir: a run folder written by ``train``.
       episodes: episodes per trained seed.
       seed: evaluation seed (distinct from training's).
+      which: "final" parameters or those of the "best" evaluation during training.
     Returns:
       [num_seeds, episodes] undiscounted returns.
     """
@@ -239,5 +256,5 @@ def evaluate(run_dir: str | Path, episodes: int = 10, seed: int = 1) -> np.ndarr
     train_config = dataclasses.replace(result.train_config, num_eval_episodes=episodes)
     trainer = jax_native.Trainer(result.agent_config, train_config)
     keys = jax.random.split(jax.random.PRNGKey(seed), train_config.num_seeds)
-    returns = jax.jit(jax.vmap(trainer.evaluate))(result.params, keys)
+    returns = jax.jit(jax.vmap(trainer.evaluate))(result._params(which), keys)
     return np.asarray(returns)

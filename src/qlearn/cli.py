@@ -92,11 +92,14 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("run", type=Path)
     evaluate.add_argument("--episodes", type=int, default=10)
     evaluate.add_argument("--seed", type=int, default=1, help="evaluation seed")
+    evaluate.add_argument("--params", choices=("final", "best"), default="final",
+                          help="final parameters, or those of the best evaluation")
 
     plot = sub.add_parser("plot", help="overlay learning curves of runs")
     plot.add_argument("runs", type=Path, nargs="+")
     plot.add_argument("--metric", default="eval_return_mean")
     plot.add_argument("--out", type=Path, default=Path("learning_curves.png"))
+    from qlearn.tabular.commands import add_commands; add_commands(sub)  # noqa: E702
     return parser
 
 
@@ -134,7 +137,7 @@ def _cmd_evaluate(args) -> int:
     from qlearn import api
 
     api.enable_compilation_cache()
-    returns = api.evaluate(args.run, episodes=args.episodes, seed=args.seed)
+    returns = api.evaluate(args.run, episodes=args.episodes, seed=args.seed, which=args.params)
     for seed, row in enumerate(returns):
         print(f"seed {seed}: mean {row.mean():.1f}  std {row.std():.1f}  "
               f"min {row.min():.1f}  max {row.max():.1f}  ({len(row)} episodes)")
@@ -157,6 +160,7 @@ def _cmd_plot(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     commands = {"train": _cmd_train, "evaluate": _cmd_evaluate, "plot": _cmd_plot}
+    from qlearn.tabular.commands import HANDLERS; commands.update(HANDLERS)  # noqa: E702
     try:
         return commands[args.command](args)
     except ConfigError as error:

@@ -7,6 +7,7 @@ Layout::
       metrics.csv         one row per evaluation per seed, appended after every chunk
       tb/seed_<i>/        TensorBoard event files, one folder per seed
       checkpoints/final.msgpack   final parameters of every seed (stacked on axis 0)
+      checkpoints/best.msgpack    parameters of each seed's best greedy evaluation
       learning_curve.png  mean eval return over seeds with a min-max band
 """
 

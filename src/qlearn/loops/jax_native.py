@@ -25,6 +25,9 @@ import jax.numpy as jnp
 from flax import struct
 
 from qlearn.agents import dqn
+from qlearn.core.exploration import EXPLORATIONS
+from qlearn.core.losses import LOSSES
+from qlearn.core.schedules import SCHEDULES
 from qlearn.envs import registry
 from qlearn.errors import ConfigError
 from qlearn.replay import uniform
@@ -37,10 +40,11 @@ class TrainConfig:
     Attributes:
       env: environment id (see ``qlearn.envs.registry.known_ids``).
       num_envs: parallel environments stepped together (>= 1).
-      total_steps: env steps of the run, summed over the parallel envs; a multiple of
-        eval_period.
-      eval_period: env steps between greedy evaluations (one chunk); a multiple of the
-        iteration size num_envs * max(1, train_period // num_envs).
+      total_steps: env steps of the run, summed over the parallel envs. The run stops at
+        the first iteration boundary at or past it (an iteration is
+        num_envs * max(1, train_period // num_envs) env steps).
+      eval_period: env steps between greedy evaluations: one fires at the first
+        iteration boundary at or past each multiple of it, and one at the end.
       num_eval_episodes: greedy episodes per evaluation (>= 1).
       num_heldout_states: states collected by a uniform random policy before learning,
         on which the mean max-Q is tracked (Mnih et al. 2013) (>= 1).
@@ -63,14 +67,15 @@ def _require(ok: bool, field: str, value, allowed: str):
         raise ConfigError(field, value, allowed)
 
 
-def validate(agent: dqn.DQNConfig, run: TrainConfig) -> None:
-    """Check every field before anything is built or compiled; raises ConfigError."""
-    from qlearn.core.exploration import EXPLORATIONS
-    from qlearn.core.losses import LOSSES
-    from qlearn.core.schedules import SCHEDULES
+def validate(agent: dqn.DQNConfig, run: TrainConfig, env=None, env_params=None) -> None:
+    """Check every field before anything is built or compiled; raises ConfigError.
 
-    _require(run.env in registry.known_ids(), "env", run.env,
-             f"unknown environment; allowed: {', '.join(registry.known_ids())}")
+    With ``env`` (a gymnax environment object) the id in ``run.env`` is only a label and
+    the object's action space is checked instead.
+    """
+    if env is None:
+        _require(run.env in registry.known_ids(), "env", run.env,
+                 f"unknown environment; allowed: {', '.join(registry.known_ids())}")
     for name in ("num_envs", "total_steps", "eval_period", "num_eval_episodes",
                  "num_heldout_states", "num_seeds"):
         value = getattr(run, name)
@@ -114,22 +119,13 @@ def validate(agent: dqn.DQNConfig, run: TrainConfig) -> None:
     else:
         _require(run.num_envs % agent.train_period == 0, "train_period", agent.train_period,
                  f"must be a multiple of num_envs ({run.num_envs}) or divide it")
-    step = iteration_steps(agent, run)
-    _require(run.eval_period % step == 0, "eval_period", run.eval_period,
-             f"must be a multiple of num_envs * max(1, train_period // num_envs) = {step}")
-    _require(run.total_steps % run.eval_period == 0, "total_steps", run.total_steps,
-             f"must be a multiple of eval_period ({run.eval_period})")
-    env, env_params = registry.make(run.env)
+    if env is None:
+        env, env_params = registry.make(run.env)
     registry.discrete_action_count(env, env_params, run.env)
 
 
 def _is_number(value) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and not math.isnan(value)
-
-
-def iteration_steps(agent: dqn.DQNConfig, run: TrainConfig) -> int:
-    """Env steps per loop iteration: one collection window and its gradient steps."""
-    return run.num_envs * max(1, agent.train_period // run.num_envs)
 
 
 @struct.dataclass
@@ -144,6 +140,8 @@ class Runner:
     step: jax.Array  # env steps so far (int32)
     episode_return: jax.Array  # [num_envs] running return of the current episodes
     heldout_obs: jax.Array  # [num_heldout_states, *obs_shape]
+    best_params: Any  # online parameters at the best greedy evaluation so far
+    best_eval_return: jax.Array  # that evaluation's mean return (-inf before the first)
     # Accumulators, reset at the start of every chunk.
     finished_return_sum: jax.Array
     finished_count: jax.Array
@@ -166,8 +164,7 @@ class Trainer:
         self.iteration_steps = train_config.num_envs * self.collect_steps
         self.updates_per_iteration = agent_config.num_gradient_steps * max(
             1, self.iteration_steps // agent_config.train_period)
-        self.iterations_per_chunk = train_config.eval_period // self.iteration_steps
-        self.num_chunks = train_config.total_steps // train_config.eval_period
+        self.num_chunks = -(-train_config.total_steps // train_config.eval_period)
 
     # ----- environment helpers ------------------------------------------------------
     def _reset(self, key, n):
@@ -214,6 +211,7 @@ class Trainer:
             env_state=env_state, obs=obs, key=key, step=jnp.zeros((), jnp.int32),
             episode_return=jnp.zeros((self.train_config.num_envs,), jnp.float32),
             heldout_obs=self._collect_heldout(heldout_key),
+            best_params=agent_state.params, best_eval_return=jnp.float32(-jnp.inf),
             finished_return_sum=zero, finished_count=zero, loss_sum=zero, loss_count=zero)
 
     def _vector_step(self, hp, runner: Runner) -> Runner:
@@ -287,15 +285,27 @@ class Trainer:
         return jax.lax.while_loop(cond, body, carry)[3]
 
     def chunk(self, runner: Runner, hp=None):
-        """``eval_period`` env steps, then a greedy evaluation. Returns (runner, metrics)."""
+        """Iterations up to the next multiple of ``eval_period`` (or ``total_steps``), then a
+        greedy evaluation. Returns (runner, metrics).
+
+        The runner keeps the parameters of the best evaluation so far (first best on ties).
+        """
         hp = dqn.hyperparams(self.agent_config) if hp is None else hp
         zero = jnp.zeros((), jnp.float32)
         runner = runner.replace(finished_return_sum=zero, finished_count=zero,
                                 loss_sum=zero, loss_count=zero)
-        runner = jax.lax.fori_loop(0, self.iterations_per_chunk,
-                                   lambda _, r: self._iteration(hp, r), runner)
+        period = self.train_config.eval_period
+        chunk_end = jnp.minimum((runner.step // period + 1) * period,
+                                self.train_config.total_steps)
+        runner = jax.lax.while_loop(lambda r: r.step < chunk_end,
+                                    lambda r: self._iteration(hp, r), runner)
         key, eval_key = jax.random.split(runner.key)
         returns = self.evaluate(runner.agent.params, eval_key)
+        improved = jnp.mean(returns) > runner.best_eval_return
+        runner = runner.replace(
+            best_params=jax.tree_util.tree_map(lambda new, old: jnp.where(improved, new, old),
+                                               runner.agent.params, runner.best_params),
+            best_eval_return=jnp.where(improved, jnp.mean(returns), runner.best_eval_return))
         heldout_q = self.agent.q_values(runner.agent.params, runner.heldout_obs)
         nan = jnp.float32(jnp.nan)
         metrics = {
@@ -321,9 +331,12 @@ class Trainer:
 
 def make_train(agent_config: dqn.DQNConfig, train_config: TrainConfig, env=None,
                env_params=None) -> Trainer:
-    """Validate both configs and build the run. ``make_train(...)(key)`` trains one seed."""
-    if env is None:
-        validate(agent_config, train_config)
+    """Validate both configs and build the run. ``make_train(...)(key)`` trains one seed.
+
+    ``env``/``env_params``: an optional gymnax environment object to train on instead of
+    the id ``train_config.env``.
+    """
+    validate(agent_config, train_config, env, env_params)
     return Trainer(agent_config, train_config, env, env_params)
 
 
