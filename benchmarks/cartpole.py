@@ -1,7 +1,7 @@
 """CartPole-v1 benchmarks; prints one JSON object per result line.
 
-(a) ``--part cleanrl``: a 500k-step run with CleanRL's published CartPole settings (one env,
-    buffer 10k, batch 128, lr 2.5e-4, target copy every 500 steps, learning starts 10k,
+(a) ``--part cleanrl``: a 500k-step run with CleanRL's published CartPole settings (one env
+    unless ``--num-envs`` says otherwise, buffer 10k, batch 128, lr 2.5e-4, target copy every 500 steps, learning starts 10k,
     one gradient step per 10 env steps, epsilon 1 -> 0.05 over 250k steps, MLP 120-84,
     squared loss, no gradient clipping). Wall time includes compiling. If
     stable-baselines3 is importable, its DQN runs the same settings and the ratio is printed.
@@ -32,17 +32,18 @@ CLEANRL = dict(hidden_sizes=(120, 84), learning_rate=2.5e-4, gamma=0.99, batch_s
 CLEANRL_STEPS = 500_000
 
 
-def part_cleanrl(seed: int, eval_period: int) -> None:
+def part_cleanrl(seed: int, eval_period: int, num_envs: int) -> None:
     import qlearn
 
     start = time.perf_counter()
     result = qlearn.train(qlearn.DQNConfig(**CLEANRL), env="CartPole-v1", seeds=1, seed=seed,
-                          total_steps=CLEANRL_STEPS, num_envs=1, eval_period=eval_period,
-                          num_eval_episodes=10)
+                          total_steps=CLEANRL_STEPS, num_envs=num_envs,
+                          eval_period=eval_period, num_eval_episodes=10)
     wall = time.perf_counter() - start
     final = result.metrics[-1]["eval_return_mean"]
     print(json.dumps({"benchmark": "cleanrl_settings_500k", "library": "qlearn", "seed": seed,
-                      "wall_s": round(wall, 2), "final_eval_return": final,
+                      "num_envs": num_envs, "wall_s": round(wall, 2),
+                      "final_eval_return": final,
                       "best_eval_return": max(r["eval_return_mean"] for r in result.metrics),
                       "env_steps_per_s": round(CLEANRL_STEPS / wall)}), flush=True)
     try:
@@ -124,13 +125,15 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--eval-period", type=int, default=10_000)
+    parser.add_argument("--num-envs", type=int, default=1,
+                        help="parallel envs for the CleanRL-settings run (CleanRL uses 1)")
     parser.add_argument("--child-seed", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child_seed is not None:
         _solve_one(args.child_seed)
         return
     if args.part in ("cleanrl", "all"):
-        part_cleanrl(args.seed, args.eval_period)
+        part_cleanrl(args.seed, args.eval_period, args.num_envs)
     if args.part in ("solve", "all"):
         part_solve(args.seeds)
 
