@@ -32,7 +32,9 @@ def learning_curves(runs: dict[str, list[dict]], out: Path, column: str = "eval_
         if values.size == 0:
             continue
         mean = np.nanmean(values, axis=0)
-        line, = ax.plot(steps, mean, label=f"{label} (mean of {values.shape[0]} seed{"s" if values.shape[0] > 1 else ""})")
+        seeds = values.shape[0]
+        line, = ax.plot(steps, mean,
+                        label=f"{label} (mean of {seeds} seed{'s' if seeds > 1 else ''})")
         if values.shape[0] > 1:
             ax.fill_between(steps, np.nanmin(values, axis=0), np.nanmax(values, axis=0),
                             color=line.get_color(), alpha=0.2, linewidth=0)
