@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-ENV = {**os.environ, "QLEARN_CACHE_DIR": ""}
+ENV = dict(os.environ)  # conftest points QLEARN_CACHE_DIR at the session cache
 
 
 def qlearn(*args, cwd=None):
@@ -106,5 +106,5 @@ def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
     (out / "checkpoints" / "final.msgpack").write_bytes(b"not a checkpoint")
     evaluated = qlearn("evaluate", str(out))
     assert evaluated.returncode == 2
-    assert "corrupt or incompatible checkpoint" in evaluated.stderr
+    assert "not a qlearn checkpoint" in evaluated.stderr
     assert len(evaluated.stderr.strip().splitlines()) == 1

@@ -10,7 +10,10 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
+import signal
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,10 +24,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from qlearn.agents.dqn import DQNConfig, hyperparams
-from qlearn.errors import ConfigError, RunFolderError
+from qlearn.errors import ConfigError, RunFolderError, TrainingDiverged, TrainingInterrupted
 from qlearn.experiment import checkpoint, plots
 from qlearn.experiment.clock import process_seconds
-from qlearn.experiment.run_folder import RunWriter, config_dict, read_config, read_metrics
+from qlearn.experiment.run_folder import (RunWriter, config_dict, read_config, read_metrics,
+                                          rows_from_metrics)
 from qlearn.loops import jax_native
 from qlearn.loops.jax_native import TrainConfig
 
@@ -113,11 +117,15 @@ def train(config: DQNConfig | None = None, *, env: str = "CartPole-v1", seeds: i
           on_chunk: Callable[[list[dict]], None] | None = None, **train_options) -> TrainResult:
     """Train DQN on a JAX-native environment, one vmapped program for all seeds.
 
+    With a run folder, a full checkpoint is written every ``checkpoint_period`` env steps
+    and at the end; SIGINT or SIGTERM stops the run after its current chunk with a
+    checkpoint (``TrainingInterrupted``), and ``resume(out)`` continues it exactly.
+
     Args:
       config: agent options (defaults: ``DQNConfig()``).
       env: environment id.
       seeds: number of seeds trained at once.
-      out: run folder to write (config.json, metrics.csv, tb/, checkpoint, figure); None
+      out: run folder to write (config.json, metrics.csv, tb/, checkpoints, figure); None
         writes nothing.
       progress: show a progress bar on stderr.
       tensorboard: write TensorBoard event files into the run folder.
@@ -127,47 +135,167 @@ def train(config: DQNConfig | None = None, *, env: str = "CartPole-v1", seeds: i
       TrainResult.
     Raises:
       ConfigError: a bad option, before anything is compiled or written.
+      TrainingInterrupted: SIGINT/SIGTERM arrived (a checkpoint was written first).
+      TrainingDiverged: NaN or inf in the loss, Q-values or parameters.
     """
     agent_config, train_config = make_configs(config, env=env, num_seeds=seeds, **train_options)
-    trainer = jax_native.Trainer(agent_config, train_config)
-    writer = None
-    if out is not None:
-        writer = RunWriter(Path(out), config_dict("dqn", agent_config, train_config),
-                           tensorboard=tensorboard)
-    rows: list[dict] = []
-    bar = _ProgressBar(train_config.total_steps) if progress else None
+    return _train(agent_config, train_config, out, progress, tensorboard, on_chunk)
 
-    def record(metrics, _elapsed):
-        wall = process_seconds()
-        if writer is not None:
-            new = writer.write_metrics(metrics, wall)
-        else:
-            new = [{"seed": s, "wall_s": wall, **{k: v[s].item() for k, v in metrics.items()}}
-                   for s in range(len(metrics["step"]))]
-        rows.extend(new)
-        if bar is not None:
-            bar.update(int(metrics["step"][0]), float(np.nanmean(metrics["eval_return_mean"])))
-        if on_chunk is not None:
-            on_chunk(new)
+
+def resume(run_dir: str | Path, progress: bool = False, tensorboard: bool = True,
+           on_chunk: Callable[[list[dict]], None] | None = None) -> TrainResult:
+    """Continue a run from its newest full checkpoint, exactly as if never interrupted.
+
+    The parameters, target parameters, optimiser state, replay contents, environment
+    states, random keys, counters and metrics all come from the checkpoint; metrics.csv is
+    rewritten to the rows the checkpoint holds (rows written after it are dropped and
+    recomputed). wall_s continues from the checkpoint's value.
+
+    Raises:
+      RunFolderError: no run folder, no checkpoint, a corrupt one, or one written for
+        another configuration or format.
+    """
+    run_dir = Path(run_dir)
+    data = read_config(run_dir)
+    agent_config, train_config = _configs_from_dict(data, run_dir)
+    path = latest_checkpoint(run_dir)
+    trainer = jax_native.Trainer(agent_config, train_config)
+    runner, header = checkpoint.load(path, _runner_template(trainer))
+    expected = config_dict("dqn", agent_config, train_config)
+    if header.get("kind") != "run" or _comparable(header.get("config")) != _comparable(expected):
+        raise RunFolderError(f"{path}: checkpoint was written for another configuration; "
+                             f"refusing to resume {run_dir} from it")
+    return _train(agent_config, train_config, run_dir, progress, tensorboard, on_chunk,
+                  runner=runner, rows=header["rows"], wall_offset=header["wall_s"])
+
+
+def _comparable(config: dict | None) -> dict | None:
+    """A config as JSON would give it back, without the library version (any version may
+    resume a checkpoint of the same format)."""
+    if config is None:
+        return None
+    return {k: v for k, v in json.loads(json.dumps(config)).items() if k != "qlearn_version"}
+
+
+def latest_checkpoint(run_dir: Path) -> Path:
+    """The newest full checkpoint of a run folder."""
+    found = sorted((Path(run_dir) / "checkpoints").glob("step_*.ckpt"))
+    if not found:
+        raise RunFolderError(f"{run_dir}: no checkpoint to resume from")
+    return found[-1]
+
+
+def _runner_template(trainer: jax_native.Trainer):
+    """Shapes and dtypes of the vmapped runner of ``trainer``'s run (nothing computed)."""
+    init = jax.vmap(trainer.init, in_axes=(0, None))
+    return jax.eval_shape(init, jax_native.seed_keys(trainer.train_config),
+                          hyperparams(trainer.agent_config))
+
+
+class _StopRequest:
+    """Turns SIGINT/SIGTERM into a request to stop after the current chunk.
+
+    A second SIGINT raises KeyboardInterrupt at once (the last checkpoint stays intact).
+    Handlers are installed only in the main thread and restored on exit.
+    """
+
+    def __init__(self):
+        self.signum = None
+        self._previous = {}
+
+    def _handle(self, signum, _frame):
+        if self.signum is not None and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.signum = signum
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc):
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        return False
+
+
+def _check_finite(metrics: dict, step: int, last_checkpoint) -> None:
+    """Raise TrainingDiverged naming the first non-finite quantity of any seed."""
+    checks = [("the loss or the parameters", ~metrics["finite"])]
+    if metrics["evaluated"].any():
+        checks.append(("the Q-values (avg_max_q)", ~np.isfinite(metrics["avg_max_q"])))
+    for quantity, bad in checks:
+        if bad.any():
+            raise TrainingDiverged(step, quantity, int(np.argmax(bad)), last_checkpoint)
+
+
+def _train(agent_config, train_config, out, progress, tensorboard, on_chunk, runner=None,
+           rows=None, wall_offset=0.0) -> TrainResult:
+    """The host side of a run: metrics, checkpoints, signals, progress; see ``train``."""
+    trainer = jax_native.Trainer(agent_config, train_config)
+    config = config_dict("dqn", agent_config, train_config)
+    out = Path(out) if out is not None else None
+    writer = RunWriter(out, config, tensorboard, rows) if out is not None else None
+    rows = list(rows or [])
+    bar = _ProgressBar(train_config.total_steps) if progress else None
+    stop = _StopRequest()
+    saved = {"step": 0 if runner is None else int(jax.device_get(runner.step)[0]),
+             "path": None}
+
+    def record(runner, metrics):
+        step = int(metrics["step"][0])
+        wall = wall_offset + process_seconds()
+        if metrics["evaluated"].any():
+            new = rows_from_metrics(metrics, wall)
+            rows.extend(new)
+            if writer is not None:
+                writer.append(new)
+            if bar is not None:
+                bar.update(step, float(np.nanmean(metrics["eval_return_mean"])))
+            if on_chunk is not None:
+                on_chunk(new)
+        _check_finite(metrics, step, saved["path"])
+        period = train_config.checkpoint_period
+        due = step // period > saved["step"] // period or step >= train_config.total_steps
+        if out is not None and (due or stop.signum is not None):
+            saved["path"] = _save_run_checkpoint(out, runner, config, step, rows, wall,
+                                                 train_config.keep_checkpoints)
+            saved["step"] = step
+        if stop.signum is not None:
+            raise TrainingInterrupted(stop.signum, step, saved["path"] if out else None)
 
     try:
         if bar is not None:
             bar.start()
-        runner, _ = jax_native.run(trainer, record)
+        with stop:
+            runner, _ = jax_native.run(trainer, record, runner=runner)
     finally:
         if bar is not None:
             bar.stop()
         if writer is not None:
             writer.close()
     params, best_params = jax.device_get((runner.agent.params, runner.best_params))
-    result = TrainResult(agent_config, train_config, rows, params, best_params,
-                         Path(out) if out is not None else None)
+    result = TrainResult(agent_config, train_config, rows, params, best_params, out)
     if out is not None:
-        checkpoint.save(Path(out) / CHECKPOINTS["final"], params)
-        checkpoint.save(Path(out) / CHECKPOINTS["best"], best_params)
-        plots.learning_curves({train_config.env: rows}, Path(out) / "learning_curve.png",
+        header = {"kind": "params", "config": config}
+        checkpoint.save(out / CHECKPOINTS["final"], params, header)
+        checkpoint.save(out / CHECKPOINTS["best"], best_params, header)
+        plots.learning_curves({train_config.env: rows}, out / "learning_curve.png",
                               title=f"DQN on {train_config.env}")
     return result
+
+
+def _save_run_checkpoint(out: Path, runner, config: dict, step: int, rows: list[dict],
+                         wall: float, keep: int) -> Path:
+    """Write checkpoints/step_<step>.ckpt (atomically) and delete all but the newest ``keep``."""
+    folder = out / "checkpoints"
+    path = folder / f"step_{step:012d}.ckpt"
+    header = {"kind": "run", "config": config, "step": step, "rows": rows, "wall_s": wall}
+    checkpoint.save(path, runner, header)
+    for old in sorted(folder.glob("step_*.ckpt"))[:-keep]:
+        old.unlink()
+    return path
 
 
 class _ProgressBar:
@@ -204,38 +332,37 @@ class _ProgressBar:
         self.progress.stop()
 
 
-def load(run_dir: str | Path) -> TrainResult:
-    """Reload a finished run: its configuration, metrics and final parameters."""
-    run_dir = Path(run_dir)
-    data = read_config(run_dir)
+def _configs_from_dict(data: dict, run_dir: Path) -> tuple[DQNConfig, TrainConfig]:
+    """Rebuild and validate the configs of a run folder's config.json."""
     if data.get("algo") != "dqn":
         raise RunFolderError(f"{run_dir}: algo {data.get('algo')!r} is not supported here")
-    agent_fields = dict(data["agent"])
-    agent_fields["hidden_sizes"] = tuple(agent_fields["hidden_sizes"])
     try:
+        agent_fields = dict(data["agent"])
+        agent_fields["hidden_sizes"] = tuple(agent_fields["hidden_sizes"])
         agent_config = DQNConfig(**agent_fields)
         train_config = TrainConfig(**data["train"])
-    except TypeError as e:
-        raise RunFolderError(f"{run_dir}/config.json: does not match this qlearn version ({e})") from None
+    except (TypeError, KeyError) as e:
+        raise RunFolderError(f"{run_dir}/config.json: does not match this qlearn version "
+                             f"({e})") from None
     jax_native.validate(agent_config, train_config)
+    return agent_config, train_config
+
+
+def load(run_dir: str | Path) -> TrainResult:
+    """Reload a finished run: its configuration, metrics and final and best parameters."""
+    run_dir = Path(run_dir)
+    agent_config, train_config = _configs_from_dict(read_config(run_dir), run_dir)
     trainer = jax_native.Trainer(agent_config, train_config)
     template = _params_template(trainer)
-    params, best_params = (checkpoint.load(run_dir / CHECKPOINTS[which], template)
+    params, best_params = (checkpoint.load(run_dir / CHECKPOINTS[which], template)[0]
                            for which in ("final", "best"))
     return TrainResult(agent_config, train_config, read_metrics(run_dir), params, best_params,
                        run_dir)
 
 
 def _params_template(trainer: jax_native.Trainer):
-    """Stacked parameters of the right shapes for every seed of ``trainer``'s run."""
-    hp = hyperparams(trainer.agent_config)
-    obs, _ = trainer.env.reset(jax.random.PRNGKey(0), trainer.env_params)
-
-    def one(key):
-        return trainer.agent.init(key, obs, hp).params
-
-    keys = jax_native.seed_keys(trainer.train_config)
-    return jax.device_get(jax.vmap(one)(keys))
+    """Shapes of the stacked parameters of every seed of ``trainer``'s run."""
+    return _runner_template(trainer).agent.params
 
 
 def evaluate(run_dir: str | Path, episodes: int = 10, seed: int = 1,

@@ -10,11 +10,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import re
+import signal
 import sys
 import time
 from pathlib import Path
 
-from qlearn.errors import ConfigError, RunFolderError
+from qlearn.errors import ConfigError, RunFolderError, TrainingDiverged, TrainingInterrupted
 
 # Field names whose flag is spelled differently.
 _FLAG_NAMES = {"num_seeds": "seeds"}
@@ -87,6 +88,8 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--out", type=Path, default=None,
                        help="run folder (default: runs/dqn-ENV-TIMESTAMP)")
     train.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    train.add_argument("--resume", type=Path, default=None, metavar="RUN",
+                       help="continue RUN from its newest checkpoint (no other config flags)")
 
     evaluate = sub.add_parser("evaluate", help="greedy returns of a saved run")
     evaluate.add_argument("run", type=Path)
@@ -116,16 +119,45 @@ def _cmd_train(args) -> int:
                     if getattr(args, f.name) is not None}
     train_fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
                     if getattr(args, f.name) is not None}
+    if args.resume is not None:
+        given = sorted({**agent_fields, **train_fields})
+        if given or args.out is not None:
+            field = given[0] if given else "out"
+            raise ConfigError(field, agent_fields.get(field, train_fields.get(field, str(args.out))),
+                              "cannot be combined with --resume (a run resumes with its own "
+                              "config.json)")
+        api.enable_compilation_cache()
+        out = args.resume
+        try:
+            result = api.resume(out, progress=not args.no_progress)
+        except TrainingInterrupted as stopped:
+            return _interrupted(stopped, out)
+        return _report(result, out)
     config = DQNConfig(**agent_fields)
     agent_config, train_config = api.make_configs(config, **train_fields)
     out = args.out or Path("runs") / f"dqn-{train_config.env}-{time.strftime('%Y%m%d-%H%M%S')}"
     if (out / "config.json").exists():
-        raise ConfigError("out", str(out), "already holds a run; choose another folder")
+        raise ConfigError("out", str(out), "already holds a run; choose another folder, or "
+                          "continue it with --resume")
     api.enable_compilation_cache()
     options = dataclasses.asdict(train_config)
     env, seeds = options.pop("env"), options.pop("num_seeds")
-    result = api.train(agent_config, env=env, seeds=seeds, out=out,
-                       progress=not args.no_progress, **options)
+    try:
+        result = api.train(agent_config, env=env, seeds=seeds, out=out,
+                           progress=not args.no_progress, **options)
+    except TrainingInterrupted as stopped:
+        return _interrupted(stopped, out)
+    return _report(result, out)
+
+
+def _interrupted(stopped: TrainingInterrupted, out: Path) -> int:
+    name = signal.Signals(stopped.signum).name
+    print(f"qlearn: {name} at step {stopped.step}: checkpoint written to {stopped.checkpoint}; "
+          f"resume with: qlearn train --resume {out}", file=sys.stderr)
+    return 128 + stopped.signum
+
+
+def _report(result, out: Path) -> int:
     last = [r for r in result.metrics if r["step"] == result.metrics[-1]["step"]]
     mean = sum(r["eval_return_mean"] for r in last) / len(last)
     print(f"final greedy eval return {mean:.1f} (mean over {len(last)} seed(s)) at step "
@@ -169,6 +201,9 @@ def main(argv: list[str] | None = None) -> int:
     except RunFolderError as error:
         print(f"qlearn: error: {error}", file=sys.stderr)
         return 2
+    except TrainingDiverged as error:
+        print(f"qlearn: error: {error}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("qlearn: interrupted", file=sys.stderr)
         return 130

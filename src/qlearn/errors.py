@@ -23,3 +23,29 @@ class ConfigError(ValueError):
 
 class RunFolderError(ValueError):
     """A run folder, metrics file or checkpoint that is missing, corrupt or incompatible."""
+
+
+class TrainingInterrupted(Exception):
+    """SIGINT or SIGTERM arrived; the run stopped after its current chunk.
+
+    Attributes: signum, step (env steps done), checkpoint (the file written, or None when
+    the run has no folder).
+    """
+
+    def __init__(self, signum: int, step: int, checkpoint):
+        self.signum, self.step, self.checkpoint = signum, step, checkpoint
+        super().__init__(f"interrupted by signal {signum} at step {step}")
+
+
+class TrainingDiverged(Exception):
+    """A NaN or infinity in the loss, the Q-values or the parameters.
+
+    Attributes: step, quantity, seed, checkpoint (the last good checkpoint, or None).
+    """
+
+    def __init__(self, step: int, quantity: str, seed: int, checkpoint):
+        self.step, self.quantity, self.seed, self.checkpoint = step, quantity, seed, checkpoint
+        kept = f"the last good checkpoint is {checkpoint}" if checkpoint else \
+            "no checkpoint had been written yet"
+        super().__init__(f"training diverged at step {step}: {quantity} not finite "
+                         f"(seed {seed}); {kept}")

@@ -1,28 +1,84 @@
-"""Parameter checkpoints as msgpack (flax.serialization), written atomically."""
+"""Checkpoint files: a pytree of arrays plus a JSON header, checksummed, written atomically.
+
+File layout: the magic line ``QLEARN-CHECKPOINT 1``, a line with the SHA-256 of the
+payload in hex, then the payload: msgpack (flax.serialization) of
+``{"header": <JSON text>, "state": <state dict of the pytree>}``. A truncated or
+bit-flipped file fails the checksum and is refused; a file whose arrays do not match the
+expected tree (another config, env or version) is refused too, never silently loaded.
+"""
 
 from __future__ import annotations
 
+import hashlib
+import json
 from pathlib import Path
 
-from flax import serialization
+import jax
+import numpy as np
+from flax import serialization, traverse_util
 
 from qlearn.errors import RunFolderError
 from qlearn.experiment.run_folder import write_atomic
 
+MAGIC = b"QLEARN-CHECKPOINT 1\n"
 
-def save(path: Path, tree) -> None:
-    """Serialise a pytree of arrays to ``path`` (write aside, then rename)."""
-    write_atomic(Path(path), serialization.to_bytes(tree))
+
+def save(path: Path, tree, header: dict | None = None) -> int:
+    """Serialise ``tree`` (arrays on host or device) with ``header``; returns bytes written."""
+    state = serialization.to_state_dict(jax.device_get(tree))
+    payload = serialization.msgpack_serialize(
+        {"header": json.dumps(header or {}), "state": state})
+    data = MAGIC + hashlib.sha256(payload).hexdigest().encode() + b"\n" + payload
+    write_atomic(Path(path), data)
+    return len(data)
+
+
+def _read_payload(path: Path) -> dict:
+    try:
+        data = Path(path).read_bytes()
+    except FileNotFoundError:
+        raise RunFolderError(f"{path}: checkpoint not found") from None
+    if not data.startswith(MAGIC):
+        raise RunFolderError(f"{path}: not a qlearn checkpoint of format 1 (bad header)")
+    rest = data[len(MAGIC):]
+    digest, _, payload = rest.partition(b"\n")
+    if hashlib.sha256(payload).hexdigest().encode() != digest:
+        raise RunFolderError(f"{path}: corrupt checkpoint (checksum mismatch: truncated or "
+                             f"altered)")
+    try:
+        return serialization.msgpack_restore(payload)
+    except Exception as e:  # a payload that passed its checksum but does not parse
+        raise RunFolderError(f"{path}: corrupt checkpoint ({type(e).__name__})") from None
+
+
+def read_header(path: Path) -> dict:
+    """The JSON header of a checkpoint (verifies the checksum)."""
+    return json.loads(_read_payload(path)["header"])
 
 
 def load(path: Path, template):
-    """Restore a pytree shaped like ``template``; a clear RunFolderError if missing or corrupt."""
-    path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise RunFolderError(f"{path}: checkpoint not found") from None
-    try:
-        return serialization.from_bytes(template, data)
-    except Exception as e:  # msgpack and shape errors come in many types
-        raise RunFolderError(f"{path}: corrupt or incompatible checkpoint ({type(e).__name__})") from None
+    """Restore (tree, header) with the structure of ``template``.
+
+    ``template`` may hold arrays or ``jax.ShapeDtypeStruct`` leaves; every leaf's path,
+    shape and dtype must match the file.
+
+    Raises:
+      RunFolderError: missing, corrupt, or not matching the template.
+    """
+    payload = _read_payload(path)
+    state = payload["state"]
+    expected = traverse_util.flatten_dict(serialization.to_state_dict(template), sep="/")
+    found = traverse_util.flatten_dict(state, sep="/") if isinstance(state, dict) else {}
+    if set(expected) != set(found):
+        missing = sorted(set(expected) - set(found))[:3]
+        extra = sorted(set(found) - set(expected))[:3]
+        raise RunFolderError(f"{path}: checkpoint does not match this run's configuration "
+                             f"(missing {missing}, unexpected {extra})")
+    for name, leaf in expected.items():
+        got = np.asarray(found[name])
+        if tuple(got.shape) != tuple(np.shape(leaf)) or got.dtype != np.dtype(leaf.dtype):
+            raise RunFolderError(
+                f"{path}: checkpoint does not match this run's configuration ({name}: "
+                f"{got.dtype}{list(got.shape)} in the file, "
+                f"{np.dtype(leaf.dtype)}{list(np.shape(leaf))} expected)")
+    return serialization.from_state_dict(template, state), json.loads(payload["header"])

@@ -6,6 +6,7 @@ Layout::
       config.json         resolved configuration (agent, train, format version)
       metrics.csv         one row per evaluation per seed, appended after every chunk
       tb/seed_<i>/        TensorBoard event files, one folder per seed
+      checkpoints/step_<N>.ckpt   full state of the run at env step N (the newest K kept)
       checkpoints/final.msgpack   final parameters of every seed (stacked on axis 0)
       checkpoints/best.msgpack    parameters of each seed's best greedy evaluation
       learning_curve.png  mean eval return over seeds with a min-max band
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import json
 import math
 import os
@@ -65,16 +67,36 @@ def read_config(run_dir: Path) -> dict:
     return data
 
 
-class RunWriter:
-    """Creates the run folder and streams metrics into it."""
+def rows_from_metrics(metrics: dict, wall_s: float) -> list[dict]:
+    """One metrics row per seed from a chunk's arrays of shape [num_seeds]."""
+    rows = []
+    for seed in range(len(metrics["step"])):
+        row = {"seed": seed}
+        for name in METRIC_COLUMNS[1:-1]:
+            row[name] = metrics[name][seed].item()
+        row["wall_s"] = round(wall_s, 3)
+        rows.append(row)
+    return rows
 
-    def __init__(self, run_dir: Path, config: dict, tensorboard: bool = True):
+
+class RunWriter:
+    """Creates (or, with ``rows``, reopens) the run folder and streams metrics into it.
+
+    ``rows``: metrics already recorded (a resumed run's checkpoint holds them);
+    metrics.csv is rewritten to exactly these before new rows are appended.
+    """
+
+    def __init__(self, run_dir: Path, config: dict, tensorboard: bool = True,
+                 rows: list[dict] | None = None):
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         write_atomic(self.run_dir / "config.json", json.dumps(config, indent=2).encode())
         self.metrics_path = self.run_dir / "metrics.csv"
-        with open(self.metrics_path, "w", newline="") as f:
-            csv.writer(f).writerow(METRIC_COLUMNS)
+        text = io.StringIO()
+        writer = csv.DictWriter(text, METRIC_COLUMNS)
+        writer.writeheader()
+        writer.writerows(rows or [])
+        write_atomic(self.metrics_path, text.getvalue().encode())
         self._tb = None
         if tensorboard:
             from tensorboardX import SummaryWriter
@@ -83,25 +105,18 @@ class RunWriter:
             self._tb = [SummaryWriter(str(self.run_dir / "tb" / f"seed_{i}"))
                         for i in range(num_seeds)]
 
-    def write_metrics(self, metrics: dict, wall_s: float) -> list[dict]:
-        """Append one row per seed; ``metrics`` holds arrays of shape [num_seeds]."""
-        num_seeds = len(metrics["step"])
-        rows = []
-        for seed in range(num_seeds):
-            row = {"seed": seed, "wall_s": round(wall_s, 3)}
-            for name in METRIC_COLUMNS[1:-1]:
-                row[name] = metrics[name][seed].item()
-            rows.append(row)
-            if self._tb is not None:
-                for name in METRIC_COLUMNS[2:-1]:
-                    value = row[name]
-                    if not math.isnan(value):
-                        self._tb[seed].add_scalar(name, value, row["step"])
+    def append(self, rows: list[dict]) -> None:
+        """Append rows to metrics.csv (flushed) and to the TensorBoard logs."""
         with open(self.metrics_path, "a", newline="") as f:
-            writer = csv.DictWriter(f, METRIC_COLUMNS)
-            writer.writerows(rows)
+            csv.DictWriter(f, METRIC_COLUMNS).writerows(rows)
             f.flush()
-        return rows
+            os.fsync(f.fileno())
+        for row in rows if self._tb is not None else []:
+            for name in METRIC_COLUMNS[2:-1]:
+                if not math.isnan(row[name]):
+                    self._tb[row["seed"]].add_scalar(name, row[name], row["step"])
+        for tb in self._tb or []:
+            tb.flush()
 
     def close(self) -> None:
         for writer in self._tb or []:

@@ -16,7 +16,6 @@ Structure of one iteration (``num_envs * collect_steps`` env steps):
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
 from typing import Any, Callable
 
@@ -46,6 +45,9 @@ class TrainConfig:
       eval_period: env steps between greedy evaluations: one fires at the first
         iteration boundary at or past each multiple of it, and one at the end.
       num_eval_episodes: greedy episodes per evaluation (>= 1).
+      checkpoint_period: env steps between full checkpoints of the run (>= 1); like
+        evaluations, one is due at the first iteration boundary at or past each multiple.
+      keep_checkpoints: how many of the newest full checkpoints to keep (>= 1).
       num_heldout_states: states collected by a uniform random policy before learning,
         on which the mean max-Q is tracked (Mnih et al. 2013) (>= 1).
       seed: base seed; seed i of a run uses the i-th split of PRNGKey(seed).
@@ -56,6 +58,8 @@ class TrainConfig:
     num_envs: int = 16
     total_steps: int = 100_000
     eval_period: int = 2_000
+    checkpoint_period: int = 25_000
+    keep_checkpoints: int = 3
     num_eval_episodes: int = 10
     num_heldout_states: int = 512
     seed: int = 0
@@ -76,8 +80,8 @@ def validate(agent: dqn.DQNConfig, run: TrainConfig, env=None, env_params=None) 
     if env is None:
         _require(run.env in registry.known_ids(), "env", run.env,
                  f"unknown environment; allowed: {', '.join(registry.known_ids())}")
-    for name in ("num_envs", "total_steps", "eval_period", "num_eval_episodes",
-                 "num_heldout_states", "num_seeds"):
+    for name in ("num_envs", "total_steps", "eval_period", "checkpoint_period",
+                 "keep_checkpoints", "num_eval_episodes", "num_heldout_states", "num_seeds"):
         value = getattr(run, name)
         _require(isinstance(value, int) and value >= 1, name, value, "must be an integer >= 1")
     _require(isinstance(run.seed, int) and run.seed >= 0, "seed", run.seed,
@@ -164,7 +168,25 @@ class Trainer:
         self.iteration_steps = train_config.num_envs * self.collect_steps
         self.updates_per_iteration = agent_config.num_gradient_steps * max(
             1, self.iteration_steps // agent_config.train_period)
-        self.num_chunks = -(-train_config.total_steps // train_config.eval_period)
+        self.chunk_steps = self._chunk_steps()
+        self.num_chunks = len(self.chunk_steps)
+
+    def _chunk_end(self, step, minimum):
+        """Where the chunk starting at ``step`` is due to end: the next multiple of
+        eval_period or checkpoint_period, or total_steps (``minimum``: min or jnp.minimum)."""
+        c = self.train_config
+        following = [(step // period + 1) * period
+                     for period in (c.eval_period, c.checkpoint_period)]
+        return minimum(minimum(following[0], following[1]), c.total_steps)
+
+    def _chunk_steps(self) -> list[int]:
+        """The env step counter at the end of every chunk of a run from step 0."""
+        steps, step = [], 0
+        while step < self.train_config.total_steps:
+            end = self._chunk_end(step, min)
+            step = -(-end // self.iteration_steps) * self.iteration_steps
+            steps.append(step)
+        return steps
 
     # ----- environment helpers ------------------------------------------------------
     def _reset(self, key, n):
@@ -284,32 +306,14 @@ class Trainer:
         carry = (obs, env_state, jnp.zeros((n,), bool), jnp.zeros((n,), jnp.float32), key, 0)
         return jax.lax.while_loop(cond, body, carry)[3]
 
-    def chunk(self, runner: Runner, hp=None):
-        """Iterations up to the next multiple of ``eval_period`` (or ``total_steps``), then a
-        greedy evaluation. Returns (runner, metrics).
-
-        The runner keeps the parameters of the best evaluation so far (first best on ties).
-        """
-        hp = dqn.hyperparams(self.agent_config) if hp is None else hp
-        zero = jnp.zeros((), jnp.float32)
-        runner = runner.replace(finished_return_sum=zero, finished_count=zero,
-                                loss_sum=zero, loss_count=zero)
-        period = self.train_config.eval_period
-        chunk_end = jnp.minimum((runner.step // period + 1) * period,
-                                self.train_config.total_steps)
-        runner = jax.lax.while_loop(lambda r: r.step < chunk_end,
-                                    lambda r: self._iteration(hp, r), runner)
+    def _evaluate_and_reset(self, runner: Runner, hp):
+        """Greedy evaluation, best-parameter tracking and the metrics; resets accumulators."""
         key, eval_key = jax.random.split(runner.key)
         returns = self.evaluate(runner.agent.params, eval_key)
         improved = jnp.mean(returns) > runner.best_eval_return
-        runner = runner.replace(
-            best_params=jax.tree_util.tree_map(lambda new, old: jnp.where(improved, new, old),
-                                               runner.agent.params, runner.best_params),
-            best_eval_return=jnp.where(improved, jnp.mean(returns), runner.best_eval_return))
         heldout_q = self.agent.q_values(runner.agent.params, runner.heldout_obs)
         nan = jnp.float32(jnp.nan)
         metrics = {
-            "step": runner.step,
             "eval_return_mean": jnp.mean(returns),
             "eval_return_std": jnp.std(returns),
             "train_episode_return": jnp.where(
@@ -318,9 +322,48 @@ class Trainer:
             "avg_max_q": jnp.mean(jnp.max(heldout_q, axis=-1)),
             "loss": jnp.where(runner.loss_count > 0,
                               runner.loss_sum / jnp.maximum(runner.loss_count, 1), nan),
-            "epsilon": self.agent.exploration_parameter(hp, runner.step),
         }
-        return runner.replace(key=key), metrics
+        zero = jnp.zeros((), jnp.float32)
+        runner = runner.replace(
+            key=key,
+            best_params=jax.tree_util.tree_map(lambda new, old: jnp.where(improved, new, old),
+                                               runner.agent.params, runner.best_params),
+            best_eval_return=jnp.where(improved, jnp.mean(returns), runner.best_eval_return),
+            finished_return_sum=zero, finished_count=zero, loss_sum=zero, loss_count=zero)
+        return runner, metrics
+
+    def _skip_evaluation(self, runner: Runner, hp):
+        nan = jnp.float32(jnp.nan)
+        return runner, {name: nan for name in ("eval_return_mean", "eval_return_std",
+                                               "train_episode_return", "avg_max_q", "loss")}
+
+    def chunk(self, runner: Runner, hp=None):
+        """Iterations up to the next multiple of ``eval_period`` or ``checkpoint_period`` (or
+        ``total_steps``); then, if an evaluation is due, a greedy evaluation.
+
+        Returns:
+          (runner, metrics): metrics["evaluated"] says whether this chunk evaluated (the
+          evaluation metrics are NaN otherwise); metrics["finite"] is False once the loss
+          or any parameter is NaN or infinite. The runner keeps the parameters of the best
+          evaluation so far (first best on ties).
+        """
+        hp = dqn.hyperparams(self.agent_config) if hp is None else hp
+        start = runner.step
+        chunk_end = self._chunk_end(start, jnp.minimum)
+        runner = jax.lax.while_loop(lambda r: r.step < chunk_end,
+                                    lambda r: self._iteration(hp, r), runner)
+        period = self.train_config.eval_period
+        evaluated = jnp.logical_or(runner.step // period > start // period,
+                                   runner.step >= self.train_config.total_steps)
+        finite = jnp.logical_and(
+            jnp.isfinite(runner.loss_sum),
+            jnp.all(jnp.array([jnp.all(jnp.isfinite(leaf))
+                               for leaf in jax.tree_util.tree_leaves(runner.agent.params)])))
+        runner, metrics = jax.lax.cond(evaluated, self._evaluate_and_reset,
+                                       self._skip_evaluation, runner, hp)
+        metrics.update(step=runner.step, evaluated=evaluated, finite=finite,
+                       epsilon=self.agent.exploration_parameter(hp, runner.step))
+        return runner, metrics
 
     def __call__(self, key, hp=None):
         """The whole run as one scan over chunks. Returns (final runner, metrics [num_chunks])."""
@@ -345,25 +388,34 @@ def seed_keys(train_config: TrainConfig):
     return jax.random.split(jax.random.PRNGKey(train_config.seed), train_config.num_seeds)
 
 
-def run(trainer: Trainer, on_chunk: Callable[[dict, float], None] | None = None, hp=None):
+def run(trainer: Trainer, on_chunk: Callable[[Runner, dict], None] | None = None, hp=None,
+        runner: Runner | None = None):
     """Train every seed of ``trainer.train_config`` chunk by chunk on the host.
 
-    ``on_chunk(metrics, elapsed_s)`` is the one callback point for metrics: it receives a
-    dict of numpy arrays of shape [num_seeds] after every chunk.
+    ``on_chunk(runner, metrics)`` is the one callback point: after every chunk it gets the
+    runner (leaves with a leading seed axis, on device) and the chunk's metrics as numpy
+    arrays of shape [num_seeds]. It may raise to stop the run.
 
+    Args:
+      trainer: the run.
+      on_chunk: the callback.
+      hp: float hyperparameters (default: from the config).
+      runner: a runner to continue from (a resumed checkpoint); default: a fresh one.
     Returns:
-      the final Runner (leaves with a leading seed axis) and the list of chunk metrics.
+      the final Runner and the list of chunk metrics.
     """
     hp = dqn.hyperparams(trainer.agent_config) if hp is None else hp
-    init = jax.jit(jax.vmap(trainer.init, in_axes=(0, None)))
     chunk = jax.jit(jax.vmap(trainer.chunk, in_axes=(0, None)), donate_argnums=0)
-    start = time.perf_counter()
-    runner = init(seed_keys(trainer.train_config), hp)
+    if runner is None:
+        init = jax.jit(jax.vmap(trainer.init, in_axes=(0, None)))
+        runner = init(seed_keys(trainer.train_config), hp)
+    step = int(jax.device_get(runner.step)[0])
     history = []
-    for _ in range(trainer.num_chunks):
+    while step < trainer.train_config.total_steps:
         runner, metrics = chunk(runner, hp)
         metrics = jax.device_get(metrics)
+        step = int(metrics["step"][0])
         history.append(metrics)
         if on_chunk is not None:
-            on_chunk(metrics, time.perf_counter() - start)
+            on_chunk(runner, metrics)
     return runner, history
