@@ -21,8 +21,9 @@ def qlearn(*args, cwd=None):
 BAD_INPUT = [
     (["--env", "NoSuchEnv-v0"], "--env='NoSuchEnv-v0': unknown environment"),
     (["--env", "Pendulum-v1"], "--env='Pendulum-v1': has a continuous action space"),
-    (["--learning-rate", "0"], "--learning-rate=0.0: must be > 0"),
-    (["--learning-rate", "-1e-3"], "--learning-rate=-0.001: must be > 0"),
+    (["--learning-rate", "0"], "--learning-rate=0.0: must be a finite number > 0"),
+    (["--learning-rate", "-1e-3"], "--learning-rate=-0.001: must be a finite number > 0"),
+    (["--learning-rate", "inf"], "--learning-rate=inf: must be a finite number > 0"),
     (["--batch-size", "0"], "--batch-size=0: must be an integer >= 1"),
     (["--total-steps", "-5"], "--total-steps=-5: must be an integer >= 1"),
     (["--total-steps", "0"], "--total-steps=0: must be an integer >= 1"),

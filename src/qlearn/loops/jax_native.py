@@ -78,40 +78,44 @@ def validate(agent: dqn.DQNConfig, run: TrainConfig, env=None, env_params=None) 
     the object's action space is checked instead.
     """
     if env is None:
-        _require(run.env in registry.known_ids(), "env", run.env,
+        _require(isinstance(run.env, str) and run.env in registry.known_ids(), "env", run.env,
                  f"unknown environment; allowed: {', '.join(registry.known_ids())}")
     for name in ("num_envs", "total_steps", "eval_period", "checkpoint_period",
                  "keep_checkpoints", "num_eval_episodes", "num_heldout_states", "num_seeds"):
         value = getattr(run, name)
-        _require(isinstance(value, int) and value >= 1, name, value, "must be an integer >= 1")
-    _require(isinstance(run.seed, int) and run.seed >= 0, "seed", run.seed,
-             "must be an integer >= 0")
+        _require(_is_int(value) and value >= 1, name, value, "must be an integer >= 1")
+    _require(_is_int(run.seed) and run.seed >= 0, "seed", run.seed, "must be an integer >= 0")
     for name in ("batch_size", "buffer_size", "train_period", "num_gradient_steps",
                  "target_update_period", "epsilon_decay_steps"):
         value = getattr(agent, name)
-        _require(isinstance(value, int) and value >= 1, name, value, "must be an integer >= 1")
-    _require(isinstance(agent.learning_starts, int) and agent.learning_starts >= 0,
+        _require(_is_int(value) and value >= 1, name, value, "must be an integer >= 1")
+    _require(_is_int(agent.learning_starts) and agent.learning_starts >= 0,
              "learning_starts", agent.learning_starts, "must be an integer >= 0")
-    _require(len(agent.hidden_sizes) >= 1 and all(isinstance(w, int) and w >= 1
-                                                   for w in agent.hidden_sizes),
+    _require(isinstance(agent.hidden_sizes, (tuple, list)) and len(agent.hidden_sizes) >= 1
+             and all(_is_int(w) and w >= 1 for w in agent.hidden_sizes),
              "hidden_sizes", agent.hidden_sizes, "must be one or more integers >= 1")
+    _require(isinstance(agent.double_q, bool), "double_q", agent.double_q,
+             "must be true or false")
     _require(agent.buffer_size >= agent.batch_size, "buffer_size", agent.buffer_size,
              f"must be >= batch_size ({agent.batch_size})")
     _require(agent.buffer_size >= run.num_envs, "buffer_size", agent.buffer_size,
              f"must be >= num_envs ({run.num_envs})")
-    for name in ("learning_rate", "adam_eps", "temperature", "max_grad_norm"):
+    for name in ("learning_rate", "adam_eps", "temperature"):
         value = getattr(agent, name)
-        _require(_is_number(value) and value > 0, name, value, "must be > 0")
+        _require(_is_number(value) and 0 < value < math.inf, name, value,
+                 "must be a finite number > 0")
+    _require(_is_number(agent.max_grad_norm) and agent.max_grad_norm > 0, "max_grad_norm",
+             agent.max_grad_norm, "must be > 0 (inf disables clipping)")
     for name in ("gamma", "epsilon_start", "epsilon_end"):
         value = getattr(agent, name)
         _require(_is_number(value) and 0.0 <= value <= 1.0, name, value, "must be in [0, 1]")
     _require(_is_number(agent.tau) and 0.0 < agent.tau <= 1.0, "tau", agent.tau,
              "must be in (0, 1]")
-    _require(agent.loss in LOSSES, "loss", agent.loss, f"allowed: {', '.join(LOSSES)}")
-    _require(agent.exploration in EXPLORATIONS, "exploration", agent.exploration,
-             f"allowed: {', '.join(EXPLORATIONS)}")
-    _require(agent.epsilon_schedule in SCHEDULES, "epsilon_schedule", agent.epsilon_schedule,
-             f"allowed: {', '.join(SCHEDULES)}")
+    for name, allowed in (("loss", LOSSES), ("exploration", EXPLORATIONS),
+                          ("epsilon_schedule", SCHEDULES)):
+        value = getattr(agent, name)
+        _require(isinstance(value, str) and value in allowed, name, value,
+                 f"allowed: {', '.join(allowed)}")
     if agent.epsilon_schedule == "exponential":
         _require(agent.epsilon_end > 0, "epsilon_end", agent.epsilon_end,
                  "must be > 0 for an exponential schedule")
@@ -126,6 +130,10 @@ def validate(agent: dqn.DQNConfig, run: TrainConfig, env=None, env_params=None) 
     if env is None:
         env, env_params = registry.make(run.env)
     registry.discrete_action_count(env, env_params, run.env)
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
 
 
 def _is_number(value) -> bool:
