@@ -139,7 +139,8 @@ def train(config: DQNConfig | None = None, *, env: str = "CartPole-v1", seeds: i
       TrainingDiverged: NaN or inf in the loss, Q-values or parameters.
     """
     agent_config, train_config = make_configs(config, env=env, num_seeds=seeds, **train_options)
-    return _train(agent_config, train_config, out, progress, tensorboard, on_chunk)
+    return _train(jax_native.Trainer(agent_config, train_config), out, progress, tensorboard,
+                  on_chunk)
 
 
 def resume(run_dir: str | Path, progress: bool = False, tensorboard: bool = True,
@@ -165,8 +166,8 @@ def resume(run_dir: str | Path, progress: bool = False, tensorboard: bool = True
     if header.get("kind") != "run" or _comparable(header.get("config")) != _comparable(expected):
         raise RunFolderError(f"{path}: checkpoint was written for another configuration; "
                              f"refusing to resume {run_dir} from it")
-    return _train(agent_config, train_config, run_dir, progress, tensorboard, on_chunk,
-                  runner=runner, rows=header["rows"], wall_offset=header["wall_s"])
+    return _train(trainer, run_dir, progress, tensorboard, on_chunk, runner=runner,
+                  rows=header["rows"], wall_offset=header["wall_s"])
 
 
 def _comparable(config: dict | None) -> dict | None:
@@ -230,10 +231,10 @@ def _check_finite(metrics: dict, step: int, last_checkpoint) -> None:
             raise TrainingDiverged(step, quantity, int(np.argmax(bad)), last_checkpoint)
 
 
-def _train(agent_config, train_config, out, progress, tensorboard, on_chunk, runner=None,
+def _train(trainer: jax_native.Trainer, out, progress, tensorboard, on_chunk, runner=None,
            rows=None, wall_offset=0.0) -> TrainResult:
     """The host side of a run: metrics, checkpoints, signals, progress; see ``train``."""
-    trainer = jax_native.Trainer(agent_config, train_config)
+    agent_config, train_config = trainer.agent_config, trainer.train_config
     config = config_dict("dqn", agent_config, train_config)
     out = Path(out) if out is not None else None
     writer = RunWriter(out, config, tensorboard, rows) if out is not None else None
