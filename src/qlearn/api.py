@@ -170,6 +170,66 @@ def resume(run_dir: str | Path, progress: bool = False, tensorboard: bool = True
                   rows=header["rows"], wall_offset=header["wall_s"])
 
 
+def compare(grid: dict[str, list], config: DQNConfig | None = None, *,
+            env: str = "CartPole-v1", seeds: int = 5, out: str | Path, progress: bool = False,
+            **train_options) -> list[dict]:
+    """Train every combination of ``grid`` x ``seeds`` and summarise them in one folder.
+
+    Each configuration is one run (its seeds vmapped in one program) in
+    ``out/runs/<name>/`` with over-estimation diagnostics on. ``out`` gets table.csv and
+    table.md (IQM and 95% bootstrap interval over seeds of final return, area under the
+    curve and mean over-estimation bias), return_and_q.png (Mnih et al. 2013, Figure 4 style),
+    estimate_vs_truth.png and start_estimate_vs_truth.png (van Hasselt et al. 2016,
+    Figure 5 style). Every configuration is validated before any is trained.
+
+    Args:
+      grid: field name (of DQNConfig or TrainConfig) -> list of values.
+      config: the base agent options.
+      env, seeds, out, progress: as in ``train``.
+      **train_options: fixed TrainConfig options.
+    Returns:
+      the table: one dict per configuration.
+    """
+    import itertools
+
+    from qlearn.experiment.compare import (figure_estimate_vs_truth, figure_return_and_q,
+                                           summarise, write_table)
+
+    config = DQNConfig() if config is None else config
+    agent_names = {f.name for f in dataclasses.fields(DQNConfig)}
+    plans = []
+    for values in itertools.product(*grid.values()):
+        overrides = dict(zip(grid, values))
+        agent_over = {k: v for k, v in overrides.items() if k in agent_names}
+        train_over = {k: v for k, v in overrides.items() if k not in agent_names}
+        label = ", ".join(f"{k}={_label(v)}" for k, v in overrides.items()) or "base"
+        agent_config, train_config = make_configs(
+            dataclasses.replace(config, **agent_over), env=env, num_seeds=seeds,
+            **{**train_options, **train_over, "diagnose_overestimation": True})
+        plans.append((label, agent_config, train_config))
+    out = Path(out)
+    runs = {}
+    for label, agent_config, train_config in plans:
+        name = "".join(c if c.isalnum() or c in "._" else "-" for c in label)
+        result = _train(jax_native.Trainer(agent_config, train_config),
+                        out / "runs" / name, progress, True, None)
+        runs[label] = result.metrics
+    table = summarise(runs)
+    write_table(table, out)
+    figure_return_and_q(runs, out / "return_and_q.png")
+    figure_estimate_vs_truth(runs, out / "estimate_vs_truth.png")
+    figure_estimate_vs_truth(runs, out / "start_estimate_vs_truth.png", start_state=True)
+    return table
+
+
+def _label(value) -> str:
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, tuple):
+        return ",".join(map(str, value))
+    return str(value)
+
+
 def _comparable(config: dict | None) -> dict | None:
     """A config as JSON would give it back, without the library version (any version may
     resume a checkpoint of the same format)."""

@@ -55,23 +55,53 @@ def _parse_sizes(text: str) -> tuple[int, ...]:
         ) from None
 
 
-def _add_config_flags(parser: argparse.ArgumentParser, cls, skip=()) -> None:
-    """One flag per dataclass field, typed from its default."""
+def _item_parser(default):
+    """How one value of a field with this default is read from the command line."""
+    if isinstance(default, bool):
+        return _parse_bool
+    if isinstance(default, int):
+        return int
+    if isinstance(default, float):
+        return float
+    if isinstance(default, tuple):
+        return _parse_sizes
+    return str
+
+
+def _metavar(default) -> str:
+    return ("BOOL" if isinstance(default, bool) else "INT" if isinstance(default, int)
+            else "FLOAT" if isinstance(default, float) else "N,N,..."
+            if isinstance(default, tuple) else "STR")
+
+
+def _list_parser(item, separator: str):
+    """Parse "a,b,c" into [item(a), item(b), item(c)] (alternatives for a comparison)."""
+    def parse(text: str) -> list:
+        return [item(part) for part in text.split(separator)]
+
+    return parse
+
+
+def _add_config_flags(parser: argparse.ArgumentParser, cls, skip=(), as_lists=False) -> None:
+    """One flag per dataclass field, typed from its default.
+
+    With ``as_lists`` each flag takes comma-separated alternatives (layer sizes: separated
+    by "/", as in 64,64/128,128) and parses to a list.
+    """
     for f in dataclasses.fields(cls):
         if f.name in skip:
             continue
         default = f.default
-        kwargs = dict(dest=f.name, default=None, help=f"(default: {default})")
-        if isinstance(default, bool):
-            kwargs.update(type=_parse_bool, nargs="?", const=True, metavar="BOOL")
-        elif isinstance(default, int):
-            kwargs.update(type=int, metavar="INT")
-        elif isinstance(default, float):
-            kwargs.update(type=float, metavar="FLOAT")
-        elif isinstance(default, tuple):
-            kwargs.update(type=_parse_sizes, metavar="N,N,...")
+        item = _item_parser(default)
+        kwargs = dict(dest=f.name, default=None, help=f"(default: {default})",
+                      metavar=_metavar(default))
+        if as_lists:
+            kwargs.update(type=_list_parser(item, "/" if isinstance(default, tuple) else ","))
+            kwargs["metavar"] += ",..."
+        elif isinstance(default, bool):
+            kwargs.update(type=item, nargs="?", const=True)
         else:
-            kwargs.update(type=str, metavar="STR")
+            kwargs.update(type=item)
         parser.add_argument(_flag(f.name), **kwargs)
 
 
@@ -90,6 +120,26 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     train.add_argument("--resume", type=Path, default=None, metavar="RUN",
                        help="continue RUN from its newest checkpoint (no other config flags)")
+
+    compare = sub.add_parser(
+        "compare", help="a grid of configurations x seeds, with a table and figures",
+        description="Every config flag takes comma-separated alternatives; the grid is "
+                    "their product. Example: qlearn compare --double-q false,true --seeds 10")
+    _add_config_flags(compare, TrainConfig, skip=("env", "num_seeds", "diagnose_overestimation"),
+                      as_lists=True)
+    _add_config_flags(compare, DQNConfig, as_lists=True)
+    compare.add_argument("--env", default="CartPole-v1")
+    compare.add_argument("--seeds", dest="num_seeds", type=int, default=5)
+    compare.add_argument("--out", type=Path, default=None,
+                         help="folder (default: runs/compare-TIMESTAMP)")
+    compare.add_argument("--no-progress", action="store_true")
+
+    demo = sub.add_parser("demo", help="reproducible experiments")
+    demo.add_argument("name", choices=("overestimation",))
+    demo.add_argument("--seeds", type=int, default=10)
+    demo.add_argument("--out", type=Path, default=None,
+                      help="folder (default: runs/demo-NAME-TIMESTAMP)")
+    demo.add_argument("--no-progress", action="store_true")
 
     evaluate = sub.add_parser("evaluate", help="greedy returns of a saved run")
     evaluate.add_argument("run", type=Path)
@@ -165,6 +215,53 @@ def _report(result, out: Path) -> int:
     return 0
 
 
+def _cmd_compare(args) -> int:
+    from qlearn import api
+    from qlearn.agents.dqn import DQNConfig
+    from qlearn.loops.jax_native import TrainConfig
+
+    names = [f.name for f in dataclasses.fields(DQNConfig)] + [
+        f.name for f in dataclasses.fields(TrainConfig)
+        if f.name not in ("env", "num_seeds", "diagnose_overestimation")]
+    grid = {name: getattr(args, name) for name in names if getattr(args, name) is not None}
+    out = args.out or Path("runs") / f"compare-{time.strftime('%Y%m%d-%H%M%S')}"
+    return _run_compare(api, grid, DQNConfig(), args.env, args.num_seeds, out,
+                        not args.no_progress, {})
+
+
+def _run_compare(api, grid, config, env, seeds, out, progress, options) -> int:
+    if (out / "table.md").exists():
+        raise ConfigError("out", str(out), "already holds a comparison; choose another folder")
+    api.enable_compilation_cache()
+    try:
+        api.compare(grid, config, env=env, seeds=seeds, out=out, progress=progress, **options)
+    except TrainingInterrupted as stopped:
+        print(f"qlearn: interrupted at step {stopped.step}; the comparison in {out} is "
+              f"incomplete", file=sys.stderr)
+        return 128 + stopped.signum
+    print((out / "table.md").read_text())
+    print(f"figures and runs in {out}")
+    return 0
+
+
+# Maximisation bias (Sutton & Barto, Example 6.7) with DQN against Double DQN.
+_OVERESTIMATION_DEMO = dict(
+    config=dict(learning_starts=500, buffer_size=5_000, epsilon_decay_steps=5_000,
+                epsilon_end=0.1, target_update_period=2_000),
+    options=dict(total_steps=20_000, eval_period=1_000, num_eval_episodes=100),
+    env="MaximizationBias")
+
+
+def _cmd_demo(args) -> int:
+    from qlearn import api
+    from qlearn.agents.dqn import DQNConfig
+
+    demo = _OVERESTIMATION_DEMO
+    out = args.out or Path("runs") / f"demo-{args.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    return _run_compare(api, {"double_q": [False, True]}, DQNConfig(**demo["config"]),
+                        demo["env"], args.seeds, out, not args.no_progress, demo["options"])
+
+
 def _cmd_evaluate(args) -> int:
     from qlearn import api
 
@@ -191,7 +288,8 @@ def _cmd_plot(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    commands = {"train": _cmd_train, "evaluate": _cmd_evaluate, "plot": _cmd_plot}
+    commands = {"train": _cmd_train, "compare": _cmd_compare, "demo": _cmd_demo,
+                "evaluate": _cmd_evaluate, "plot": _cmd_plot}
     from qlearn.tabular.commands import HANDLERS; commands.update(HANDLERS)  # noqa: E702
     try:
         return commands[args.command](args)

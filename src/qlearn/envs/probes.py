@@ -12,7 +12,13 @@ Each is a JAX-native gymnax environment. With discount gamma the true values are
 * ``Probe-TimeLimit``: one constant obs, reward 1 every step, never terminates; the time
   limit truncates every episode after 5 steps. Truncation bootstraps, so
   Q = 1 / (1 - gamma).
-* ``Probe-Terminate5``: the same, but the episode TERMINATES after 5 steps. The obs does
+* ``MaximizationBias``: Sutton & Barto's Example 6.7 with ten actions. From state A
+  (obs [1, 0]) action 0 ends the episode with reward 0 and every other action moves to
+  state B (obs [0, 1]) with reward 0; from B every action ends the episode with a reward
+  drawn from N(-0.1, 1). True values: Q(A, 0) = 0, Q(A, a > 0) = -0.1 gamma,
+  Q(B, a) = -0.1. The max over noisy estimates of Q(B, .) makes Q-learning over-estimate
+  Q(A, a > 0) and prefer going to B; Double Q-learning shrinks that bias.
+* ``Probe-Terminate5``: the same as ``Probe-TimeLimit``, but the episode TERMINATES after 5 steps. The obs does
   not reveal time, so with squared loss and every step equally often in replay the least
   squares fixed point is Q = 1 + gamma * (4/5) * Q, i.e. Q = 1 / (1 - 0.8 gamma).
 """
@@ -121,6 +127,28 @@ class Terminate5(ProbeEnv):
     episode_length = 5
 
 
+class MaximizationBias(ProbeEnv):
+    episode_length = 2
+    obs_size = 2
+    actions = 10
+    mean_reward_b = -0.1
+
+    def _obs(self, state):
+        # sign holds the position: -1 in A, +1 in B (reset draws it, step_env sets it)
+        return jnp.where(state.sign > 0, jnp.array([0.0, 1.0]), jnp.array([1.0, 0.0]))
+
+    def reset_env(self, key, params):
+        state = ProbeState(time=0, sign=jnp.float32(-1.0))
+        return self._obs(state), state
+
+    def step_env(self, key, state, action, params):
+        in_b = state.sign > 0
+        reward = jnp.where(in_b, self.mean_reward_b + jax.random.normal(key), 0.0)
+        terminated = jnp.logical_or(in_b, action == 0)
+        state = state.replace(time=state.time + 1, sign=jnp.float32(1.0))
+        return self._obs(state), state, reward.astype(jnp.float32), terminated, {}
+
+
 PROBES = {
     "Probe-Constant": ConstantReward,
     "Probe-RewardByObs": RewardByObs,
@@ -128,4 +156,5 @@ PROBES = {
     "Probe-RewardByAction": RewardByAction,
     "Probe-TimeLimit": TimeLimit,
     "Probe-Terminate5": Terminate5,
+    "MaximizationBias": MaximizationBias,
 }

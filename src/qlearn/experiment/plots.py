@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 
-def _curve(rows: list[dict], column: str):
+def curve(rows: list[dict], column: str):
     """steps [n] and values [num_seeds, n] from metrics rows."""
     seeds = sorted({int(r["seed"]) for r in rows})
     per_seed = [[r for r in rows if int(r["seed"]) == s] for s in seeds]
@@ -28,7 +28,7 @@ def learning_curves(runs: dict[str, list[dict]], out: Path, column: str = "eval_
 
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
     for label, rows in runs.items():
-        steps, values = _curve(rows, column)
+        steps, values = curve(rows, column)
         if values.size == 0:
             continue
         mean = np.nanmean(values, axis=0)

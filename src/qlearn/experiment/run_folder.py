@@ -27,7 +27,9 @@ from qlearn.errors import RunFolderError
 
 FORMAT_VERSION = 1
 METRIC_COLUMNS = ("seed", "step", "eval_return_mean", "eval_return_std", "avg_max_q",
-                  "train_episode_return", "loss", "epsilon", "wall_s")
+                  "train_episode_return", "loss", "epsilon", "q_estimate", "true_return",
+                  "overestimation", "start_q", "start_return", "start_overestimation",
+                  "wall_s")
 
 
 def write_atomic(path: Path, data: bytes) -> None:

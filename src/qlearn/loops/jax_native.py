@@ -27,9 +27,14 @@ from qlearn.agents import dqn
 from qlearn.core.exploration import EXPLORATIONS
 from qlearn.core.losses import LOSSES
 from qlearn.core.schedules import SCHEDULES
+from qlearn.diagnostics.overestimation import overestimation
 from qlearn.envs import registry
 from qlearn.errors import ConfigError
 from qlearn.replay import uniform
+
+
+OVERESTIMATION_METRICS = ("q_estimate", "true_return", "overestimation", "start_q",
+                          "start_return", "start_overestimation")
 
 
 @dataclass(frozen=True)
@@ -50,6 +55,8 @@ class TrainConfig:
       keep_checkpoints: how many of the newest full checkpoints to keep (>= 1).
       num_heldout_states: states collected by a uniform random policy before learning,
         on which the mean max-Q is tracked (Mnih et al. 2013) (>= 1).
+      diagnose_overestimation: at every evaluation, compare Q(s_t, a_t) with the
+        discounted return really received (``qlearn.diagnostics.overestimation``).
       seed: base seed; seed i of a run uses the i-th split of PRNGKey(seed).
       num_seeds: seeds trained at once with vmap (>= 1).
     """
@@ -62,6 +69,7 @@ class TrainConfig:
     keep_checkpoints: int = 3
     num_eval_episodes: int = 10
     num_heldout_states: int = 512
+    diagnose_overestimation: bool = False
     seed: int = 0
     num_seeds: int = 1
 
@@ -94,8 +102,9 @@ def validate(agent: dqn.DQNConfig, run: TrainConfig, env=None, env_params=None) 
     _require(isinstance(agent.hidden_sizes, (tuple, list)) and len(agent.hidden_sizes) >= 1
              and all(_is_int(w) and w >= 1 for w in agent.hidden_sizes),
              "hidden_sizes", agent.hidden_sizes, "must be one or more integers >= 1")
-    _require(isinstance(agent.double_q, bool), "double_q", agent.double_q,
-             "must be true or false")
+    for config, name in ((agent, "double_q"), (run, "diagnose_overestimation")):
+        _require(isinstance(getattr(config, name), bool), name, getattr(config, name),
+                 "must be true or false")
     _require(agent.buffer_size >= agent.batch_size, "buffer_size", agent.buffer_size,
              f"must be >= batch_size ({agent.batch_size})")
     _require(agent.buffer_size >= run.num_envs, "buffer_size", agent.buffer_size,
@@ -290,34 +299,59 @@ class Trainer:
                                    lambda a: a, runner.agent)
         return runner.replace(agent=agent_state)
 
-    def evaluate(self, params, key):
-        """Undiscounted returns of ``num_eval_episodes`` greedy episodes. Returns [episodes]."""
+    def _greedy_rollout(self, params, key, record: bool):
+        """Run ``num_eval_episodes`` greedy episodes to their end (or the time limit).
+
+        Returns the undiscounted returns [episodes] and, with ``record``, the trajectory
+        (q_taken, rewards, alive: [limit, episodes]; truncated: [episodes]).
+        """
         n = self.train_config.num_eval_episodes
         key, reset_key = jax.random.split(key)
         obs, env_state = self._reset(reset_key, n)
         limit = self.env_params.max_steps_in_episode
+        rows = limit if record else 0
+        trajectory = {"q_taken": jnp.zeros((rows, n), jnp.float32),
+                      "rewards": jnp.zeros((rows, n), jnp.float32),
+                      "alive": jnp.zeros((rows, n), bool),
+                      "truncated": jnp.zeros((n,), bool)}
 
         def cond(carry):
-            _, _, done, _, _, t = carry
+            _, _, done, _, _, t, _ = carry
             return jnp.logical_and(jnp.logical_not(jnp.all(done)), t < limit)
 
         def body(carry):
-            obs, env_state, done, returns, key, t = carry
+            obs, env_state, done, returns, key, t, trajectory = carry
             key, step_key = jax.random.split(key)
-            actions = self.agent.greedy_actions(params, obs)
+            q = self.agent.q_values(params, obs)
+            actions = jnp.argmax(q, axis=-1).astype(jnp.int32)
             obs, env_state, reward, terminated, truncated, _ = self._step(step_key, env_state,
                                                                            actions)
-            returns = returns + jnp.where(done, 0.0, reward)
+            reward = jnp.where(done, 0.0, reward.astype(jnp.float32))
+            if record:
+                q_taken = jnp.take_along_axis(q, actions[:, None], axis=-1)[:, 0]
+                trajectory = {
+                    "q_taken": trajectory["q_taken"].at[t].set(q_taken),
+                    "rewards": trajectory["rewards"].at[t].set(reward),
+                    "alive": trajectory["alive"].at[t].set(~done),
+                    "truncated": trajectory["truncated"] | (~done & truncated & ~terminated),
+                }
             done = done | terminated | truncated
-            return obs, env_state, done, returns, key, t + 1
+            return obs, env_state, done, returns + reward, key, t + 1, trajectory
 
-        carry = (obs, env_state, jnp.zeros((n,), bool), jnp.zeros((n,), jnp.float32), key, 0)
-        return jax.lax.while_loop(cond, body, carry)[3]
+        carry = (obs, env_state, jnp.zeros((n,), bool), jnp.zeros((n,), jnp.float32), key, 0,
+                 trajectory)
+        carry = jax.lax.while_loop(cond, body, carry)
+        return carry[3], carry[6]
+
+    def evaluate(self, params, key):
+        """Undiscounted returns of ``num_eval_episodes`` greedy episodes. Returns [episodes]."""
+        return self._greedy_rollout(params, key, record=False)[0]
 
     def _evaluate_and_reset(self, runner: Runner, hp):
         """Greedy evaluation, best-parameter tracking and the metrics; resets accumulators."""
         key, eval_key = jax.random.split(runner.key)
-        returns = self.evaluate(runner.agent.params, eval_key)
+        record = self.train_config.diagnose_overestimation
+        returns, trajectory = self._greedy_rollout(runner.agent.params, eval_key, record)
         improved = jnp.mean(returns) > runner.best_eval_return
         heldout_q = self.agent.q_values(runner.agent.params, runner.heldout_obs)
         nan = jnp.float32(jnp.nan)
@@ -330,7 +364,12 @@ class Trainer:
             "avg_max_q": jnp.mean(jnp.max(heldout_q, axis=-1)),
             "loss": jnp.where(runner.loss_count > 0,
                               runner.loss_sum / jnp.maximum(runner.loss_count, 1), nan),
+            **{name: nan for name in OVERESTIMATION_METRICS},
         }
+        if record:
+            metrics.update(overestimation(trajectory["q_taken"], trajectory["rewards"],
+                                          trajectory["alive"], trajectory["truncated"],
+                                          hp["gamma"]))
         zero = jnp.zeros((), jnp.float32)
         runner = runner.replace(
             key=key,
@@ -343,7 +382,8 @@ class Trainer:
     def _skip_evaluation(self, runner: Runner, hp):
         nan = jnp.float32(jnp.nan)
         return runner, {name: nan for name in ("eval_return_mean", "eval_return_std",
-                                               "train_episode_return", "avg_max_q", "loss")}
+                                               "train_episode_return", "avg_max_q", "loss",
+                                               *OVERESTIMATION_METRICS)}
 
     def chunk(self, runner: Runner, hp=None):
         """Iterations up to the next multiple of ``eval_period`` or ``checkpoint_period`` (or

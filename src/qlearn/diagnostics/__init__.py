@@ -1,0 +1,1 @@
+"""Diagnostics the papers used: held-out average Q, over-estimation, evaluation statistics."""

@@ -1,0 +1,122 @@
+"""Summaries of a grid of runs: the comparison table and the two figures.
+
+Per configuration, over seeds (interquartile mean and 95% percentile-bootstrap interval):
+final eval return (the last evaluation), area under the curve (the mean of the eval
+return over all evaluations, i.e. the area divided by the run length) and over-estimation
+bias (estimated Q minus true discounted return, over all counted states and at the start
+state, averaged over all evaluations of the run).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+import numpy as np
+
+from qlearn.diagnostics.statistics import bootstrap_interval, iqm
+from qlearn.experiment.plots import curve
+
+SUMMARY = (("final_return", "eval_return_mean", "last"),
+           ("auc_return", "eval_return_mean", "mean"),
+           ("overestimation", "overestimation", "mean"),
+           ("start_overestimation", "start_overestimation", "mean"))
+
+
+def per_seed(rows: list[dict], column: str, how: str) -> np.ndarray:
+    """One number per seed: the last or the mean value of ``column`` over evaluations."""
+    _, values = curve(rows, column)
+    if how == "last":
+        return values[:, -1]
+    return np.nanmean(values, axis=1)
+
+
+def summarise(runs: dict[str, list[dict]]) -> list[dict]:
+    """The table: one dict per configuration with IQM and interval of every summary."""
+    table = []
+    for label, rows in runs.items():
+        entry = {"configuration": label, "seeds": len({r["seed"] for r in rows})}
+        for name, column, how in SUMMARY:
+            values = per_seed(rows, column, how)
+            values = values[~np.isnan(values)]
+            low, high = bootstrap_interval(values)
+            entry.update({f"{name}_iqm": iqm(values), f"{name}_low": low,
+                          f"{name}_high": high})
+        table.append(entry)
+    return table
+
+
+def write_table(table: list[dict], folder: Path) -> str:
+    """Write table.csv and table.md into ``folder``; returns the Markdown text."""
+    with open(folder / "table.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, list(table[0]))
+        writer.writeheader()
+        writer.writerows(table)
+    header = ["configuration", "seeds"] + [name for name, _, _ in SUMMARY]
+    lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
+    for entry in table:
+        cells = [entry["configuration"], str(entry["seeds"])]
+        for name, _, _ in SUMMARY:
+            m, lo, hi = (entry[f"{name}_{k}"] for k in ("iqm", "low", "high"))
+            cells.append("n/a" if math.isnan(m) else f"{m:.3g} [{lo:.3g}, {hi:.3g}]")
+        lines.append("| " + " | ".join(cells) + " |")
+    text = "\n".join(lines) + "\n\nIQM over seeds [95% bootstrap interval]\n"
+    (folder / "table.md").write_text(text)
+    return text
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def figure_return_and_q(runs: dict[str, list[dict]], out: Path) -> Path:
+    """Mnih et al. (2013) Figure 4 style: eval return and mean max-Q on held-out states over
+    training, two panels, one line (mean over seeds, min-max band) per configuration."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), dpi=120)
+    for ax, column, title in ((axes[0], "eval_return_mean", "average greedy return"),
+                              (axes[1], "avg_max_q", "average max-Q on held-out states")):
+        for label, rows in runs.items():
+            steps, values = curve(rows, column)
+            line, = ax.plot(steps, np.nanmean(values, axis=0), label=label)
+            ax.fill_between(steps, np.nanmin(values, axis=0), np.nanmax(values, axis=0),
+                            color=line.get_color(), alpha=0.15, linewidth=0)
+        ax.set_title(title)
+        ax.set_xlabel("environment steps")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+    return out
+
+
+def figure_estimate_vs_truth(runs: dict[str, list[dict]], out: Path,
+                             start_state: bool = False) -> Path:
+    """van Hasselt et al. (2016) Figure 5 style: the value estimate (solid) and the true
+    discounted return of the greedy policy (dashed) over training, one colour per
+    configuration, means over seeds."""
+    plt = _pyplot()
+    estimate, truth = ("start_q", "start_return") if start_state else ("q_estimate",
+                                                                       "true_return")
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    for label, rows in runs.items():
+        steps, q = curve(rows, estimate)
+        _, g = curve(rows, truth)
+        line, = ax.plot(steps, np.nanmean(q, axis=0), label=f"{label}: estimate")
+        ax.plot(steps, np.nanmean(g, axis=0), linestyle="--", color=line.get_color(),
+                label=f"{label}: true return")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("value at the start state" if start_state else "value over visited states")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+    return out
