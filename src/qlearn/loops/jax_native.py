@@ -2,9 +2,10 @@
 
 ``make_train(agent_config, train_config)`` returns a ``Trainer``; ``trainer(key)`` runs
 every chunk in one ``lax.scan`` and ``jax.jit(jax.vmap(trainer))`` trains many seeds at
-once. ``trainer.init`` and ``trainer.chunk`` expose the same run in pieces: one chunk is
-``eval_period`` env steps followed by a greedy evaluation, so a host driver (``run``)
-can update a progress bar and write metrics between chunks.
+once. ``trainer.init`` and ``trainer.chunk`` expose the same run in pieces: a chunk runs
+to the next multiple of ``eval_period`` or ``checkpoint_period`` and evaluates greedily
+when an evaluation is due, so a host driver (``run``) can update a progress bar, write
+metrics and checkpoint between chunks.
 
 Structure of one iteration (``num_envs * collect_steps`` env steps):
   collect ``collect_steps`` vectorised steps with the exploration policy -> replay add ->
@@ -163,7 +164,7 @@ class Runner:
     heldout_obs: jax.Array  # [num_heldout_states, *obs_shape]
     best_params: Any  # online parameters at the best greedy evaluation so far
     best_eval_return: jax.Array  # that evaluation's mean return (-inf before the first)
-    # Accumulators, reset at the start of every chunk.
+    # Accumulators since the last evaluation (reset by it).
     finished_return_sum: jax.Array
     finished_count: jax.Array
     loss_sum: jax.Array
