@@ -2,19 +2,58 @@
 
 from __future__ import annotations
 
+import functools
+
 import gymnax
 from gymnax.environments import spaces
 
+from qlearn.envs.gridworld import GRIDWORLDS
 from qlearn.envs.probes import PROBES
+from qlearn.envs.toy_text import GYMNASIUM_IDS, TabularEnv, gymnasium_mdp
 from qlearn.errors import ConfigError
+
+# Finite MDPs (qlearn.envs.gridworld, qlearn.envs.toy_text): exact model + JAX port.
+# A "-coords" suffix on a grid id gives (row, col) observations instead of one-hot.
+_COORDS = "-coords"
 
 # gymnax environments that need data downloads or are not single-agent Markov tasks.
 _EXCLUDED = {"MNISTBandit-bsuite"}
 
 
+def tabular_ids(coords: bool = True) -> list[str]:
+    """Ids of the finite MDPs (GridWorlds, Gymnasium toy-text ports); with ``coords``,
+    also their "-coords" variants (grids only)."""
+    base = list(GRIDWORLDS) + list(GYMNASIUM_IDS)
+    if not coords:
+        return base
+    return base + [i + _COORDS for i in base if i != "Taxi"]
+
+
+def make_mdp(env_id: str):
+    """The exact model (``qlearn.envs.toy_text.MDP``) of a tabular id (a "-coords"
+    suffix is ignored: the model is the same).
+
+    Raises:
+      ConfigError: not a tabular id.
+    """
+    base = env_id[: -len(_COORDS)] if env_id.endswith(_COORDS) else env_id
+    if env_id not in tabular_ids():
+        raise ConfigError("env", env_id, f"not a tabular environment; allowed: "
+                          f"{', '.join(tabular_ids(coords=False))}")
+    if base in GRIDWORLDS:
+        return _gridworld(base)
+    return gymnasium_mdp(base)
+
+
+@functools.lru_cache(maxsize=None)
+def _gridworld(env_id: str):
+    return GRIDWORLDS[env_id]()
+
+
 def known_ids() -> list[str]:
     """Every id ``make`` accepts."""
-    return [i for i in gymnax.registered_envs if i not in _EXCLUDED] + list(PROBES)
+    return ([i for i in gymnax.registered_envs if i not in _EXCLUDED] + list(PROBES)
+            + tabular_ids())
 
 
 def make(env_id: str):
@@ -25,6 +64,9 @@ def make(env_id: str):
     """
     if env_id in PROBES:
         env = PROBES[env_id]()
+        return env, env.default_params
+    if env_id in tabular_ids():
+        env = TabularEnv(make_mdp(env_id), "coords" if env_id.endswith(_COORDS) else "onehot")
         return env, env.default_params
     if env_id in _EXCLUDED or env_id not in gymnax.registered_envs:
         raise ConfigError("env", env_id, f"unknown environment; allowed: {', '.join(known_ids())}")
