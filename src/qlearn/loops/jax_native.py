@@ -186,25 +186,30 @@ class Trainer:
         self.iteration_steps = train_config.num_envs * self.collect_steps
         self.updates_per_iteration = agent_config.num_gradient_steps * max(
             1, self.iteration_steps // agent_config.train_period)
-        self.chunk_steps = self._chunk_steps()
-        self.num_chunks = len(self.chunk_steps)
+        self.plans = self.chunk_plans(0)
+        self.num_chunks = len(self.plans)
 
-    def _chunk_end(self, step, minimum):
-        """Where the chunk starting at ``step`` is due to end: the next multiple of
-        eval_period or checkpoint_period, or total_steps (``minimum``: min or jnp.minimum)."""
-        c = self.train_config
-        following = [(step // period + 1) * period
-                     for period in (c.eval_period, c.checkpoint_period)]
-        return minimum(minimum(following[0], following[1]), c.total_steps)
+    def chunk_plans(self, step: int) -> list[tuple[int, int, bool]]:
+        """The chunks of the run from ``step`` on, as (start step, iterations, evaluate?).
 
-    def _chunk_steps(self) -> list[int]:
-        """The env step counter at the end of every chunk of a run from step 0."""
-        steps, step = [], 0
-        while step < self.train_config.total_steps:
-            end = self._chunk_end(step, min)
-            step = -(-end // self.iteration_steps) * self.iteration_steps
-            steps.append(step)
-        return steps
+        A chunk runs to the first iteration boundary at or past the next multiple of
+        eval_period or checkpoint_period (or total_steps); it evaluates if it crossed a
+        multiple of eval_period or ends the run. The plan is computed on the host, so
+        the compiled loop's control flow never depends on per-seed values (under vmap a
+        per-seed condition would turn every branch into a select over the whole replay
+        buffer, copying it at every step).
+        """
+        c, size = self.train_config, self.iteration_steps
+        plans = []
+        while step < c.total_steps:
+            end = min([(step // period + 1) * period
+                       for period in (c.eval_period, c.checkpoint_period)] + [c.total_steps])
+            new_step = -(-end // size) * size
+            evaluate = new_step // c.eval_period > step // c.eval_period or \
+                new_step >= c.total_steps
+            plans.append((step, (new_step - step) // size, evaluate))
+            step = new_step
+        return plans
 
     # ----- environment helpers ------------------------------------------------------
     def _reset(self, key, n):
@@ -289,14 +294,20 @@ class Trainer:
         return runner.replace(agent=agent_state, key=key, loss_sum=runner.loss_sum + loss_sum,
                               loss_count=runner.loss_count + self.updates_per_iteration)
 
-    def _iteration(self, hp, runner: Runner) -> Runner:
+    def _iteration(self, hp, runner: Runner, step_before) -> Runner:
+        """One collection window, its gradient steps and a due target update.
+
+        ``step_before`` is the env step count at the start, as an unbatched scalar (equal
+        to runner.step for every seed), so the conditions below stay real branches.
+        """
         runner = jax.lax.fori_loop(0, self.collect_steps,
                                    lambda _, r: self._vector_step(hp, r), runner)
-        runner = jax.lax.cond(runner.step >= self.agent_config.learning_starts,
+        step_after = step_before + self.iteration_steps
+        runner = jax.lax.cond(step_after >= self.agent_config.learning_starts,
                               lambda r: self._learn(hp, r), lambda r: r, runner)
         period = self.agent_config.target_update_period
-        crossed = runner.step // period > (runner.step - self.iteration_steps) // period
-        agent_state = jax.lax.cond(crossed, lambda a: self.agent.update_target(a, hp),
+        agent_state = jax.lax.cond(step_after // period > step_before // period,
+                                   lambda a: self.agent.update_target(a, hp),
                                    lambda a: a, runner.agent)
         return runner.replace(agent=agent_state)
 
@@ -386,39 +397,39 @@ class Trainer:
                                                "train_episode_return", "avg_max_q", "loss",
                                                *OVERESTIMATION_METRICS)}
 
-    def chunk(self, runner: Runner, hp=None):
-        """Iterations up to the next multiple of ``eval_period`` or ``checkpoint_period`` (or
-        ``total_steps``); then, if an evaluation is due, a greedy evaluation.
+    def chunk(self, runner: Runner, hp, plan):
+        """Run one chunk of ``chunk_plans``: its iterations, then a greedy evaluation if due.
 
+        Args:
+          runner: the state, whose step must equal the plan's start step.
+          hp: float hyperparameters (``dqn.hyperparams``).
+          plan: (start step, number of iterations, evaluate?) from ``chunk_plans``;
+            traced scalars, so every chunk reuses one compiled program.
         Returns:
           (runner, metrics): metrics["evaluated"] says whether this chunk evaluated (the
           evaluation metrics are NaN otherwise); metrics["finite"] is False once the loss
           or any parameter is NaN or infinite. The runner keeps the parameters of the best
           evaluation so far (first best on ties).
         """
-        hp = dqn.hyperparams(self.agent_config) if hp is None else hp
-        start = runner.step
-        chunk_end = self._chunk_end(start, jnp.minimum)
-        runner = jax.lax.while_loop(lambda r: r.step < chunk_end,
-                                    lambda r: self._iteration(hp, r), runner)
-        period = self.train_config.eval_period
-        evaluated = jnp.logical_or(runner.step // period > start // period,
-                                   runner.step >= self.train_config.total_steps)
+        start, num_iterations, evaluate = plan
+        runner = jax.lax.fori_loop(
+            0, num_iterations,
+            lambda i, r: self._iteration(hp, r, start + i * self.iteration_steps), runner)
         finite = jnp.logical_and(
             jnp.isfinite(runner.loss_sum),
             jnp.all(jnp.array([jnp.all(jnp.isfinite(leaf))
                                for leaf in jax.tree_util.tree_leaves(runner.agent.params)])))
-        runner, metrics = jax.lax.cond(evaluated, self._evaluate_and_reset,
+        runner, metrics = jax.lax.cond(evaluate, self._evaluate_and_reset,
                                        self._skip_evaluation, runner, hp)
-        metrics.update(step=runner.step, evaluated=evaluated, finite=finite,
+        metrics.update(step=runner.step, evaluated=jnp.asarray(evaluate), finite=finite,
                        epsilon=self.agent.exploration_parameter(hp, runner.step))
         return runner, metrics
 
     def __call__(self, key, hp=None):
         """The whole run as one scan over chunks. Returns (final runner, metrics [num_chunks])."""
-        runner = self.init(key, hp)
-        return jax.lax.scan(lambda r, _: self.chunk(r, hp), runner, None,
-                            length=self.num_chunks)
+        hp = dqn.hyperparams(self.agent_config) if hp is None else hp
+        plans = tuple(jnp.asarray(column) for column in zip(*self.plans))
+        return jax.lax.scan(lambda r, plan: self.chunk(r, hp, plan), self.init(key, hp), plans)
 
 
 def make_train(agent_config: dqn.DQNConfig, train_config: TrainConfig, env=None,
@@ -454,16 +465,16 @@ def run(trainer: Trainer, on_chunk: Callable[[Runner, dict], None] | None = None
       the final Runner and the list of chunk metrics.
     """
     hp = dqn.hyperparams(trainer.agent_config) if hp is None else hp
-    chunk = jax.jit(jax.vmap(trainer.chunk, in_axes=(0, None)), donate_argnums=0)
+    chunk = jax.jit(jax.vmap(trainer.chunk, in_axes=(0, None, None)), donate_argnums=0)
     if runner is None:
         init = jax.jit(jax.vmap(trainer.init, in_axes=(0, None)))
         runner = init(seed_keys(trainer.train_config), hp)
-    step = int(jax.device_get(runner.step)[0])
     history = []
-    while step < trainer.train_config.total_steps:
-        runner, metrics = chunk(runner, hp)
+    for start, num_iterations, evaluate in trainer.chunk_plans(
+            int(jax.device_get(runner.step)[0])):
+        plan = (jnp.int32(start), jnp.int32(num_iterations), jnp.bool_(evaluate))
+        runner, metrics = chunk(runner, hp, plan)
         metrics = jax.device_get(metrics)
-        step = int(metrics["step"][0])
         history.append(metrics)
         if on_chunk is not None:
             on_chunk(runner, metrics)
