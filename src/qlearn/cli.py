@@ -152,7 +152,7 @@ def build_parser() -> argparse.ArgumentParser:
     plot.add_argument("runs", type=Path, nargs="+")
     plot.add_argument("--metric", default="eval_return_mean")
     plot.add_argument("--out", type=Path, default=Path("learning_curves.png"))
-    from qlearn.tabular.commands import add_commands
+    from qlearn.cli_tabular import add_commands
 
     add_commands(sub)
     return parser
@@ -292,7 +292,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     commands = {"train": _cmd_train, "compare": _cmd_compare, "demo": _cmd_demo,
                 "evaluate": _cmd_evaluate, "plot": _cmd_plot}
-    from qlearn.tabular.commands import HANDLERS
+    from qlearn.cli_tabular import HANDLERS
 
     commands.update(HANDLERS)
     try:

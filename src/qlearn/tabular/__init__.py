@@ -7,7 +7,6 @@
 * ``td``: Q-learning, SARSA and expected SARSA from experience with the core/ TD
   targets, one ``lax.scan`` per seed, ``vmap`` over seeds.
 * ``figures``: greedy arrows over a V heat map (PNG) and in the terminal.
-* ``commands``: the ``qlearn tabular`` and ``qlearn gridworld`` commands.
 
-Imports only core/ and envs/ (``commands``, the CLI adapter, also experiment/).
+Imports only core/ and envs/; the commands live in ``qlearn.cli_tabular``.
 """

@@ -1,8 +1,7 @@
 """The ``qlearn tabular`` and ``qlearn gridworld`` commands (wired into ``qlearn.cli``).
 
-This module is the command-line adapter of tabular/ (it sits at the level of cli.py, so
-unlike the rest of tabular/ it also uses experiment/ for run folders and learning
-curves). Handlers return an exit status; bad input raises ConfigError before anything is
+The command-line adapter of tabular/, beside cli.py in the top layer (it uses
+experiment/ for run folders and learning curves). Handlers return an exit status; bad input raises ConfigError before anything is
 compiled or written, which the CLI prints as one line naming the flag and exits 2.
 
     qlearn tabular --env FrozenLake-4x4 --algo q_learning --seeds 16 --total-steps 200000
