@@ -183,7 +183,8 @@ def compare(grid: dict[str, list], config: DQNConfig | None = None, *,
     Figure 5 style). Every configuration is validated before any is trained.
 
     Args:
-      grid: field name (of DQNConfig or TrainConfig) -> list of values.
+      grid: field name (of DQNConfig or TrainConfig) -> list of values; the
+        configurations are named by the fields with more than one value.
       config: the base agent options.
       env, seeds, out, progress: as in ``train``.
       **train_options: fixed TrainConfig options.
@@ -202,7 +203,8 @@ def compare(grid: dict[str, list], config: DQNConfig | None = None, *,
         overrides = dict(zip(grid, values))
         agent_over = {k: v for k, v in overrides.items() if k in agent_names}
         train_over = {k: v for k, v in overrides.items() if k not in agent_names}
-        label = ", ".join(f"{k}={_label(v)}" for k, v in overrides.items()) or "base"
+        label = ", ".join(f"{k}={_label(v)}" for k, v in overrides.items()
+                          if len(grid[k]) > 1) or "base"
         agent_config, train_config = make_configs(
             dataclasses.replace(config, **agent_over), env=env, num_seeds=seeds,
             **{**train_options, **train_over, "diagnose_overestimation": True})
