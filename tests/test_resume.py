@@ -86,7 +86,7 @@ def test_injected_nan_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path)
         qlearn.train(config, env="Probe-TimeLimit", out=out, total_steps=20_000,
                      eval_period=1_000, checkpoint_period=500, num_envs=4)
     error = diverged.value
-    assert error.step > 600 and "not finite" in str(error)
+    assert error.step > 600 and "became NaN or infinite" in str(error)
     assert error.checkpoint is not None and error.checkpoint.exists()
     assert f"step {error.step}" in str(error)
     trainer = jax_native.Trainer(config, _train_config_of(out))
@@ -190,3 +190,18 @@ def test_sigkill_leaves_a_loadable_checkpoint_and_metrics(tmp_path):
                                      api._runner_template(trainer))
     assert int(runner.step[0]) == header["step"] > 0
     assert len(api.read_metrics(out)) >= len(header["rows"])
+
+
+def test_divergence_on_the_command_line_is_one_line_and_exit_1(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.run(
+        [sys.executable, "-m", "qlearn.cli", "train", "--env", "Probe-TimeLimit",
+         "--learning-rate", "1e30", "--max-grad-norm", "inf", "--hidden-sizes", "8",
+         "--learning-starts", "600", "--buffer-size", "500", "--batch-size", "16",
+         "--train-period", "4", "--num-envs", "4", "--total-steps", "20000",
+         "--eval-period", "1000", "--checkpoint-period", "500", "--no-progress",
+         "--out", str(out)], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 1, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "training diverged at step" in lines[0], proc.stderr
+    assert "the last good checkpoint is" in lines[0]

@@ -47,5 +47,5 @@ class TrainingDiverged(Exception):
         self.step, self.quantity, self.seed, self.checkpoint = step, quantity, seed, checkpoint
         kept = f"the last good checkpoint is {checkpoint}" if checkpoint else \
             "no checkpoint had been written yet"
-        super().__init__(f"training diverged at step {step}: {quantity} not finite "
-                         f"(seed {seed}); {kept}")
+        super().__init__(f"training diverged at step {step}: {quantity} became NaN or "
+                         f"infinite (seed {seed}); {kept}")
