@@ -1,4 +1,5 @@
-"""The ``qlearn`` command: train, evaluate, plot.
+"""The ``qlearn`` command: train, compare, demo, evaluate, plot (and, from
+``qlearn.cli_tabular``, tabular and gridworld).
 
 Every DQNConfig and TrainConfig field is a flag (``learning_rate`` -> ``--learning-rate``;
 ``num_seeds`` is ``--seeds``). Bad input is one line on stderr and exit status 2, before
@@ -19,7 +20,6 @@ from qlearn.errors import ConfigError, RunFolderError, TrainingDiverged, Trainin
 
 # Field names whose flag is spelled differently.
 _FLAG_NAMES = {"num_seeds": "seeds"}
-_FIELD_NAMES = {flag: field for field, flag in _FLAG_NAMES.items()}
 
 
 class _Parser(argparse.ArgumentParser):
@@ -158,10 +158,6 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _config_error_line(error: ConfigError) -> str:
-    return f"qlearn: error: {_flag(error.field)}={error.value!r}: {error.allowed}"
-
-
 def _cmd_train(args) -> int:
     from qlearn import api
     from qlearn.agents.dqn import DQNConfig
@@ -298,7 +294,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return commands[args.command](args)
     except ConfigError as error:
-        print(_config_error_line(error), file=sys.stderr)
+        print(f"qlearn: error: {error.as_flag(_FLAG_NAMES)}", file=sys.stderr)
         return 2
     except RunFolderError as error:
         print(f"qlearn: error: {error}", file=sys.stderr)

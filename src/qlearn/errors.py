@@ -16,9 +16,11 @@ class ConfigError(ValueError):
         self.allowed = allowed
         super().__init__(f"{field}={value!r}: {allowed}")
 
-    def as_flag(self) -> str:
-        """The same message with the field spelled as a command-line flag."""
-        return f"--{self.field.replace('_', '-')}={self.value!r}: {self.allowed}"
+    def as_flag(self, flag_names: dict[str, str] | None = None) -> str:
+        """The message with the field spelled as its command-line flag (``flag_names``
+        maps fields whose flag is spelled differently)."""
+        name = (flag_names or {}).get(self.field, self.field).replace("_", "-")
+        return f"--{name}={self.value!r}: {self.allowed}"
 
 
 class RunFolderError(ValueError):
