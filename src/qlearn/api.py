@@ -9,12 +9,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
 import signal
 import threading
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -27,6 +27,7 @@ from qlearn.agents.dqn import DQNConfig, hyperparams
 from qlearn.errors import ConfigError, RunFolderError, TrainingDiverged, TrainingInterrupted
 from qlearn.experiment import checkpoint, plots
 from qlearn.experiment.clock import process_seconds
+from qlearn.experiment.progress import ProgressBar
 from qlearn.experiment.run_folder import (RunWriter, config_dict, read_config, read_metrics,
                                           rows_from_metrics)
 from qlearn.loops import jax_native
@@ -301,7 +302,7 @@ def _train(trainer: jax_native.Trainer, out, progress, tensorboard, on_chunk, ru
     out = Path(out) if out is not None else None
     writer = RunWriter(out, config, tensorboard, rows) if out is not None else None
     rows = list(rows or [])
-    bar = _ProgressBar(train_config.total_steps) if progress else None
+    bar = ProgressBar(train_config.total_steps) if progress else None
     stop = _StopRequest()
     saved = {"step": 0 if runner is None else int(jax.device_get(runner.step)[0]),
              "path": None}
@@ -329,13 +330,9 @@ def _train(trainer: jax_native.Trainer, out, progress, tensorboard, on_chunk, ru
             raise TrainingInterrupted(stop.signum, step, saved["path"] if out else None)
 
     try:
-        if bar is not None:
-            bar.start()
-        with stop:
+        with bar or contextlib.nullcontext(), stop:
             runner, _ = jax_native.run(trainer, record, runner=runner)
     finally:
-        if bar is not None:
-            bar.stop()
         if writer is not None:
             writer.close()
     params, best_params = jax.device_get((runner.agent.params, runner.best_params))
@@ -359,40 +356,6 @@ def _save_run_checkpoint(out: Path, runner, config: dict, step: int, rows: list[
     for old in sorted(folder.glob("step_*.ckpt"))[:-keep]:
         old.unlink()
     return path
-
-
-class _ProgressBar:
-    """A Rich progress bar: env steps, steps/s since the first chunk, latest mean eval return.
-
-    The first chunk includes compiling, so the rate is measured from its end.
-    """
-
-    def __init__(self, total_steps: int):
-        from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
-                                   TimeElapsedColumn)
-
-        self.progress = Progress(
-            TextColumn("[bold]training"), BarColumn(), MofNCompleteColumn(),
-            TextColumn("{task.fields[rate]} steps/s"), TextColumn("eval {task.fields[ret]}"),
-            TimeElapsedColumn(), transient=False)
-        self.task = self.progress.add_task("train", total=total_steps, rate="-",
-                                           ret="(compiling)")
-        self.first = None  # (step, time) at the end of the first chunk
-
-    def start(self):
-        self.progress.start()
-
-    def update(self, step: int, eval_return: float):
-        now = time.perf_counter()
-        if self.first is None:
-            self.first = (step, now)
-            rate = "-"
-        else:
-            rate = f"{(step - self.first[0]) / max(now - self.first[1], 1e-9):,.0f}"
-        self.progress.update(self.task, completed=step, rate=rate, ret=f"{eval_return:.1f}")
-
-    def stop(self):
-        self.progress.stop()
 
 
 def _configs_from_dict(data: dict, run_dir: Path) -> tuple[DQNConfig, TrainConfig]:

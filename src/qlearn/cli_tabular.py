@@ -24,6 +24,7 @@ Run folder of ``qlearn tabular``::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import dataclasses
 import json
@@ -242,33 +243,11 @@ def _run_planning(args, mdp, config, out: Path) -> int:
     return 0
 
 
-class _Progress:
-    """A Rich progress bar over the run's budget (env steps or episodes) and the latest
-    mean exact greedy return; the first chunk includes compiling."""
-
-    def __init__(self, total: int, unit: str):
-        from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
-                                   TimeElapsedColumn)
-
-        self.progress = Progress(TextColumn(f"[bold]training ({unit})"), BarColumn(),
-                                 MofNCompleteColumn(), TextColumn("greedy {task.fields[ret]}"),
-                                 TimeElapsedColumn())
-        self.task = self.progress.add_task("train", total=total, ret="(compiling)")
-
-    def __enter__(self):
-        self.progress.start()
-        return self
-
-    def update(self, done: int, ret: float):
-        self.progress.update(self.task, completed=done, ret=f"{ret:.3f}")
-
-    def __exit__(self, *exc):
-        self.progress.stop()
-
-
 def _run_td(args, mdp, config, run, out: Path) -> int:
     from qlearn.envs import registry
     from qlearn.experiment import plots
+    from qlearn.experiment.clock import process_seconds
+    from qlearn.experiment.progress import ProgressBar
     from qlearn.tabular import planning
 
     env, env_params = registry.make(args.env)
@@ -280,12 +259,12 @@ def _run_td(args, mdp, config, run, out: Path) -> int:
     out.mkdir(parents=True, exist_ok=True)
     _write_config(out, {"algo": config.algo, "env": args.env,
                         "tabular": dataclasses.asdict(config), "run": dataclasses.asdict(run)})
-    start = time.perf_counter()
     rows: list[dict] = []
-    progress = None if args.no_progress else _Progress(run.budget, run.unit)
+    progress = None if args.no_progress else ProgressBar(run.budget, unit=run.unit,
+                                                          value_label="greedy")
 
     def on_chunk(metrics, _elapsed):
-        wall = round(time.perf_counter() - start, 3)
+        wall = round(process_seconds(), 3)
         for seed in range(run.num_seeds):
             rows.append({"seed": seed, **{k: metrics[k][seed].item() for k in TD_COLUMNS},
                          "wall_s": wall})
@@ -293,10 +272,7 @@ def _run_td(args, mdp, config, run, out: Path) -> int:
             done = metrics["step" if run.total_steps is not None else "episodes"]
             progress.update(int(np.min(done)), float(np.mean(metrics["eval_return_mean"])))
 
-    if progress is not None:
-        with progress:
-            state, _ = td.train(learner, on_chunk=on_chunk)
-    else:
+    with progress or contextlib.nullcontext():
         state, _ = td.train(learner, on_chunk=on_chunk)
     _write_csv(out / "metrics.csv", rows)
     q = np.asarray(state.q)
