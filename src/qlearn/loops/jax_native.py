@@ -66,7 +66,7 @@ class TrainConfig:
     num_envs: int = 16
     total_steps: int = 100_000
     eval_period: int = 2_000
-    checkpoint_period: int = 25_000
+    checkpoint_period: int = 20_000
     keep_checkpoints: int = 3
     num_eval_episodes: int = 10
     num_heldout_states: int = 512
