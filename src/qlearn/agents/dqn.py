@@ -133,8 +133,7 @@ class DQN:
         """Exploratory actions for a batch of observations.
 
         Returns:
-          actions [batch] int32, their behaviour probabilities [batch], and the
-          exploration parameter used.
+          actions [batch] int32 and their behaviour probabilities [batch].
         """
         q = self.q_values(state.params, obs)
         parameter = self.exploration_parameter(hp, step)
@@ -143,7 +142,7 @@ class DQN:
         )
         keys = jax.random.split(key, obs.shape[0])
         actions, action_probs = jax.vmap(exploration.sample_action)(keys, probs)
-        return actions, action_probs, parameter
+        return actions, action_probs
 
     def greedy_actions(self, params, obs):
         """argmax_a Q(obs, a) for a batch of observations (lowest index on ties)."""

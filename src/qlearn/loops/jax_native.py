@@ -27,6 +27,7 @@ from flax import struct
 from qlearn.agents import dqn
 from qlearn.core.exploration import EXPLORATIONS
 from qlearn.core.losses import LOSSES
+from qlearn.core import seeding
 from qlearn.core.schedules import SCHEDULES
 from qlearn.diagnostics.overestimation import overestimation
 from qlearn.envs import registry
@@ -261,8 +262,8 @@ class Trainer:
 
     def _vector_step(self, hp, runner: Runner) -> Runner:
         key, act_key, env_key = jax.random.split(runner.key, 3)
-        actions, action_probs, _ = self.agent.act(runner.agent, hp, act_key, runner.obs,
-                                                  runner.step)
+        actions, action_probs = self.agent.act(runner.agent, hp, act_key, runner.obs,
+                                               runner.step)
         next_obs, env_state, reward, terminated, truncated, info = self._step(
             env_key, runner.env_state, actions)
         reward = reward.astype(jnp.float32)
@@ -444,8 +445,8 @@ def make_train(agent_config: dqn.DQNConfig, train_config: TrainConfig, env=None,
 
 
 def seed_keys(train_config: TrainConfig):
-    """One distinct key per seed, split from PRNGKey(seed)."""
-    return jax.random.split(jax.random.PRNGKey(train_config.seed), train_config.num_seeds)
+    """One distinct key per seed of the run (``qlearn.core.seeding.seed_keys``)."""
+    return seeding.seed_keys(train_config.seed, train_config.num_seeds)
 
 
 def run(trainer: Trainer, on_chunk: Callable[[Runner, dict], None] | None = None, hp=None,

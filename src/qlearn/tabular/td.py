@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from qlearn.core import exploration, schedules, targets
+from qlearn.core import exploration, schedules, seeding, targets
 from qlearn.envs.toy_text import TabularEnv, TabularEnvParams, sample_index
 from qlearn.errors import ConfigError
 
@@ -471,8 +471,8 @@ def make_td(config: TDConfig, run: TDRunConfig, env: TabularEnv, env_params: Tab
 
 
 def seed_keys(run: TDRunConfig):
-    """One distinct key per seed, split from PRNGKey(seed). [num_seeds, 2]."""
-    return jax.random.split(jax.random.PRNGKey(run.seed), run.num_seeds)
+    """One distinct key per seed of ``run`` (``qlearn.core.seeding.seed_keys``)."""
+    return seeding.seed_keys(run.seed, run.num_seeds)
 
 
 def train(learner: TabularTD, hp=None, on_chunk: Callable[[dict, float], None] | None = None):
