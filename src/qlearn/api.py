@@ -152,7 +152,8 @@ def make_configs(config=None, **options) -> tuple[Any, TrainConfig]:
 
 def train(config=None, *, env: str = "CartPole-v1", seeds: int = 1,
           out: str | Path | None = None, progress: bool = False, tensorboard: bool = True,
-          on_chunk: Callable[[list[dict]], None] | None = None, **train_options) -> TrainResult:
+          on_chunk: Callable[[list[dict]], None] | None = None, distributed: str = "",
+          **train_options) -> TrainResult:
     """Train DQN or QT-Opt: on a JAX-native environment, one vmapped program for all
     seeds; DQN on a Gymnasium one (``loop="host"``, or any id gymnax does not know), the
     host loop.
@@ -174,6 +175,11 @@ def train(config=None, *, env: str = "CartPole-v1", seeds: int = 1,
       progress: show a progress bar on stderr.
       tensorboard: write TensorBoard event files into the run folder.
       on_chunk: called with the new metrics rows after every evaluation.
+      distributed: "" (one process) or "apex": distributed actors, a replay service and
+        one learner on Ray (``qlearn.distributed.apex``; needs ``qlearn[ray]``), for
+        host-loop envs; its options are the ``ApexConfig`` fields (num_actors,
+        param_sync_period, apex_epsilon, apex_alpha, ..., ray_address), given here as
+        keyword arguments and recorded in config.json under "distributed".
       **train_options: any other ``TrainConfig`` field (total_steps, num_envs, loop,
         preset, ...) or ``DQNConfig`` field (they replace those of ``config``).
     Returns:
@@ -183,9 +189,39 @@ def train(config=None, *, env: str = "CartPole-v1", seeds: int = 1,
       TrainingInterrupted: SIGINT/SIGTERM arrived (a checkpoint was written first).
       TrainingDiverged: NaN or inf in the loss, Q-values or parameters.
     """
+    if distributed:
+        return _train_distributed(config, distributed, env, seeds, out, progress, tensorboard,
+                                  on_chunk, train_options)
     agent_config, train_config = make_configs(config, env=env, num_seeds=seeds, **train_options)
     return _train(select.make_trainer(agent_config, train_config), out, progress, tensorboard,
                   on_chunk)
+
+
+def _train_distributed(config, distributed, env, seeds, out, progress, tensorboard, on_chunk,
+                       train_options) -> TrainResult:
+    """``train`` with ``distributed="apex"``: the driver runs the learner and writes the
+    run folder through ``_train``, as any host-loop run."""
+    from qlearn.distributed import apex
+
+    if distributed != "apex":
+        raise ConfigError("distributed", distributed, "allowed: apex")
+    names = {f.name for f in dataclasses.fields(apex.ApexConfig)}
+    options = dict(train_options)
+    apex_options = {k: options.pop(k) for k in list(options) if k in names}
+    apex_options = {k: v for k, v in apex_options.items() if v is not None}
+    if options.get("loop", "auto") not in ("auto", "host"):
+        raise ConfigError("loop", options["loop"], "must be host with distributed apex "
+                          "(its actors step Gymnasium envs)")
+    options["loop"] = "host"
+    agent_config, train_config = make_configs(config, env=env, num_seeds=seeds, **options)
+    apex_config = apex.ApexConfig(**apex_options)
+    trainer = apex.make_trainer(agent_config, train_config, apex_config)
+    try:
+        return _train(trainer, out, progress, tensorboard, on_chunk,
+                      extra_config={"distributed": {"kind": "apex",
+                                                    **dataclasses.asdict(apex_config)}})
+    finally:
+        trainer.close()
 
 
 def resume(run_dir: str | Path, progress: bool = False, tensorboard: bool = True,
@@ -342,10 +378,12 @@ def _check_finite(metrics: dict, step: int, last_checkpoint) -> None:
 
 
 def _train(trainer: jax_native.Trainer, out, progress, tensorboard, on_chunk, runner=None,
-           rows=None, wall_offset=0.0) -> TrainResult:
-    """The host side of a run: metrics, checkpoints, signals, progress; see ``train``."""
+           rows=None, wall_offset=0.0, extra_config: dict | None = None) -> TrainResult:
+    """The host side of a run: metrics, checkpoints, signals, progress; see ``train``.
+    ``extra_config``: more top-level entries for config.json (a distributed run's options)."""
     agent_config, train_config = trainer.agent_config, trainer.train_config
-    config = config_dict(algo_name(agent_config), agent_config, train_config)
+    config = {**config_dict(algo_name(agent_config), agent_config, train_config),
+              **(extra_config or {})}
     out = Path(out) if out is not None else None
     writer = RunWriter(out, config, tensorboard, rows) if out is not None else None
     rows = list(rows or [])

@@ -142,6 +142,13 @@ def build_parser(algo: str = "dqn") -> argparse.ArgumentParser:
     train.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     train.add_argument("--resume", type=Path, default=None, metavar="RUN",
                        help="continue RUN from its newest checkpoint (no other config flags)")
+    train.add_argument("--distributed", choices=("apex",), default=None,
+                       help="apex: distributed actors + replay + one learner on Ray "
+                            "(host-loop envs; needs qlearn[ray]); the flags below "
+                            "--num-actors ... --ray-address configure it")
+    from qlearn.distributed.apex import ApexConfig
+
+    _add_config_flags(train, ApexConfig)
 
     collect = sub.add_parser(
         "collect", help="write a dataset of transitions for offline training",
@@ -209,7 +216,17 @@ def _cmd_train(args) -> int:
                     if getattr(args, f.name) is not None}
     train_fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
                     if getattr(args, f.name) is not None}
+    from qlearn.distributed.apex import ApexConfig
+
+    apex_fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(ApexConfig)
+                   if getattr(args, f.name) is not None}
+    if apex_fields and args.distributed is None:
+        field = sorted(apex_fields)[0]
+        raise ConfigError(field, apex_fields[field], "needs --distributed apex")
     if args.resume is not None:
+        if args.distributed is not None:
+            raise ConfigError("distributed", args.distributed, "cannot be combined with "
+                              "--resume (distributed runs cannot resume)")
         given = sorted({**agent_fields, **train_fields})
         if args.algo is not None:
             raise ConfigError("algo", args.algo, "cannot be combined with --resume (a run "
@@ -228,12 +245,18 @@ def _cmd_train(args) -> int:
         return _report(result, out)
     if train_fields.get("offline") and "env" not in train_fields:
         train_fields["env"] = dataset.load(train_fields["offline"])[1].get("env")
+    if args.distributed is not None and train_fields.get("loop", "auto") == "auto":
+        train_fields["loop"] = "host"  # Ape-X actors step Gymnasium envs
     if train_fields.get("preset"):  # a preset's agent options are DQN's; flags override them
         base, options = None, {**agent_fields, **train_fields}
         agent_config, train_config = api.make_configs(None, **options)
     else:
         base, options = config_cls(**agent_fields), dict(train_fields)
         agent_config, train_config = api.make_configs(base, **options)
+    if args.distributed is not None:
+        from qlearn.distributed import apex
+
+        apex.validate(ApexConfig(**apex_fields), agent_config, train_config)
     out = args.out or Path("runs") / (f"{algo}-{train_config.env}-"
                                       f"{time.strftime('%Y%m%d-%H%M%S')}")
     if (out / "config.json").exists():
@@ -242,8 +265,10 @@ def _cmd_train(args) -> int:
     api.enable_compilation_cache()
     env, seeds = options.pop("env", train_config.env), options.pop("num_seeds", 1)
     try:
+        distributed = {"distributed": args.distributed, **apex_fields} if args.distributed \
+            else {}
         result = api.train(base, env=env, seeds=seeds, out=out,
-                           progress=not args.no_progress, **options)
+                           progress=not args.no_progress, **distributed, **options)
     except TrainingInterrupted as stopped:
         return _interrupted(stopped, out)
     return _report(result, out)

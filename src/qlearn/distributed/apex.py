@@ -181,6 +181,21 @@ def _ray():
     return ray
 
 
+_JAX_CACHE_OPTIONS = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
+                      "jax_persistent_cache_min_entry_size_bytes")
+
+
+def _jax_cache_options() -> dict:
+    """The driver's persistent-compilation-cache settings, for its Ray processes."""
+    return {name: getattr(jax.config, name) for name in _JAX_CACHE_OPTIONS}
+
+
+def _apply_jax_options(options: dict | None) -> None:
+    for name, value in (options or {}).items():
+        if value is not None:
+            jax.config.update(name, value)
+
+
 def _stack_rows(rows: list[dict]) -> dict:
     return {name: np.stack([row[name] for row in rows]) for name in rows[0]}
 
@@ -207,10 +222,12 @@ class ReplayShard:
       capacity: slots per actor buffer (a multiple of num_envs).
       example_obs: one observation.
       gamma: the discount (float; traced in the compiled add).
+      jax_options: jax.config settings to apply first (the driver's compilation cache).
     """
 
     def __init__(self, actor_ids, agent, num_envs: int, capacity: int, example_obs,
-                 gamma: float):
+                 gamma: float, jax_options: dict | None = None):
+        _apply_jax_options(jax_options)
         self.actor_ids = list(actor_ids)
         self.agent, self.num_envs = agent, num_envs
         self.replay = host.UniformReplay(agent, num_envs)
@@ -221,7 +238,8 @@ class ReplayShard:
         self.next_sequence = {a: 0 for a in self.actor_ids}
         self.accepted_steps = 0
         self.accepted: list[tuple[int, int, int, int]] = []  # (actor, incarnation, seq, steps)
-        self.rejected = 0
+        self.rejected = 0  # duplicates and windows of an older incarnation
+        self.dropped_at_stop = 0
         self.cuts = 0
         self.finished_return_sum, self.finished_count = 0.0, 0
         self.allowed_steps = math.inf
@@ -250,6 +268,9 @@ class ReplayShard:
         pause), "stop": the run is over}.
         """
         actor, incarnation, sequence = meta["actor_id"], meta["incarnation"], meta["sequence"]
+        if self.stopping:  # the count is final: nothing more is stored or counted
+            self.dropped_at_stop += 1
+            return {"accepted": False, **self.status()}
         fresh = incarnation == self.incarnation[actor] and sequence >= self.next_sequence[actor]
         if fresh:
             if sequence > self.next_sequence[actor]:  # a window went missing: cut
@@ -307,13 +328,16 @@ class ReplayShard:
         batches = self._sample([self.buffers[a] for a in self.actor_ids], key, num_batches)
         return jax.device_get(batches), stats
 
-    def stop(self) -> None:
+    def stop(self) -> int:
+        """Accept nothing more; returns the final count of accepted env steps."""
         self.stopping = True
+        return self.accepted_steps
 
     def report(self) -> dict:
         """Everything counted, for the driver's summary and the tests."""
         return {"accepted": list(self.accepted), "accepted_steps": self.accepted_steps,
-                "rejected": self.rejected, "cuts": self.cuts,
+                "rejected": self.rejected, "dropped_at_stop": self.dropped_at_stop,
+                "cuts": self.cuts,
                 "incarnation": dict(self.incarnation), "size": self.size()}
 
     def storage(self, actor_id: int):
@@ -342,7 +366,8 @@ class Actor:
     """
 
     def __init__(self, actor_id: int, agent_config, train_config, env, epsilon: float,
-                 apex: ApexConfig, shard):
+                 apex: ApexConfig, shard, jax_options: dict | None = None):
+        _apply_jax_options(jax_options)
         ray = _ray()
         self.actor_id, self.apex, self.shard = actor_id, apex, shard
         self.incarnation = ray.get(shard.register.remote(actor_id))
@@ -456,6 +481,8 @@ class ApexTrainer:
         self.actors, self.shards, self.run_refs = [], [], []
         self._ray_started = False
         self.final_report = None
+        self.learner_updates = 0
+        self._frozen = None
 
     # ----- the trainer interface of host.run ---------------------------------------------
     def chunk_plans(self, step: int):
@@ -480,7 +507,8 @@ class ApexTrainer:
         self.shard_actors = [[i for i in range(apex.num_actors) if self.shard_of[i] == j]
                              for j in range(apex.num_replay_shards)]
         self.shards = [shard_cls.remote(ids, self.agent, c.num_envs, capacity,
-                                        np.asarray(local.obs[0]), float(hp["gamma"]))
+                                        np.asarray(local.obs[0]), float(hp["gamma"]),
+                                        _jax_cache_options())
                        for ids in self.shard_actors]
         state = ApexState(agent=local.agent, key=local.key, step=0,
                           heldout_obs=local.heldout_obs, best_params=local.agent.params,
@@ -490,23 +518,37 @@ class ApexTrainer:
         actor_cls = ray.remote(num_cpus=1, max_restarts=apex.max_actor_restarts,
                                max_task_retries=-1)(Actor)
         self.actors = [actor_cls.remote(i, self.agent_config, c, self.source, self.epsilons[i],
-                                        apex, self.shards[self.shard_of[i]])
+                                        apex, self.shards[self.shard_of[i]],
+                                        _jax_cache_options())
                        for i in range(apex.num_actors)]
         self.run_refs = [actor.run.remote() for actor in self.actors]
         return state
 
     def chunk(self, state: ApexState, hp, plan):
-        """Learn until the counter reaches the plan's end, then evaluate if due.
+        """Learn until the counter reaches the plan's end and every update due is done,
+        then evaluate if due.
 
-        The counter moves in whole windows, so a chunk may end a few windows past its
-        planned step; ``metrics["step"]`` is the true count.
+        The counter moves in whole windows and actors keep stepping while the driver
+        evaluates, so a chunk may end past its planned step (by at most about
+        ``max_lag_steps`` plus the windows in flight); ``metrics["step"]`` is the true
+        count.
         """
         start, num_iterations, evaluate = plan
         end = max(start + num_iterations * self.iteration_steps, state.step)
-        while state.step < end:
+        target = None  # updates to finish the chunk with, fixed once the end is reached
+        while True:
             self._check_actors()
-            if self._due(state.step) - state.updates >= self.apex.updates_per_call:
+            if target is None and state.step >= end:
+                if end >= self.train_config.total_steps:
+                    state.step = self._freeze()  # the final count; no window is lost
+                # The updates due at this count are done before the chunk ends (the
+                # host loop's ratio), whatever the actors add meanwhile.
+                target = self._due(state.step)
+            due = self._due(state.step) if target is None else target
+            if due - state.updates >= self.apex.updates_per_call:
                 self._learn_step(state, hp)
+            elif target is not None:
+                break
             else:
                 before = state.step
                 self._absorb(state, _ray().get([s.stats.remote(a) for s, a in
@@ -518,6 +560,7 @@ class ApexTrainer:
                     time.sleep(_POLL_S)
         if state.step >= self.train_config.total_steps:
             self.stop()
+        self.learner_updates = state.updates
         loss_sum = jnp.asarray(state.loss_sum, jnp.float32)
         finite = common.all_finite(loss_sum, state.agent.params)
         if evaluate:
@@ -639,12 +682,14 @@ class ApexTrainer:
             ray.get(ref)  # raises the actor's error
 
     # ----- shutting down -----------------------------------------------------------------
-    def stop(self) -> None:
-        """Tell the actors to stop, collect the shards' report, end the Ray processes."""
+    def stop(self) -> int | None:
+        """Freeze the shards' counts, stop the actors, keep the shards' report
+        (``final_report``) and end the Ray processes. Returns the final count of accepted
+        env steps (None if already stopped)."""
         if not self.shards:
-            return
+            return None
         ray = _ray()
-        ray.get([shard.stop.remote() for shard in self.shards])
+        total = self._freeze()
         ready, _ = ray.wait(self.run_refs, num_returns=len(self.run_refs), timeout=30)
         summaries = []
         for ref in ready:
@@ -653,10 +698,18 @@ class ApexTrainer:
             except Exception as error:  # reported, not raised: the run itself is over
                 summaries.append({"error": repr(error)})
         reports = ray.get([shard.report.remote() for shard in self.shards])
-        self.final_report = {"shards": reports, "actors": summaries}
+        self.final_report = {"shards": reports, "actors": summaries, "accepted_steps": total}
         for handle in self.actors + self.shards:
             ray.kill(handle, no_restart=True)
         self.actors, self.shards, self.run_refs = [], [], []
+        return total
+
+    def _freeze(self) -> int:
+        """Make the shards accept nothing more; returns the final accepted env steps."""
+        if self._frozen is None:
+            ray = _ray()
+            self._frozen = sum(ray.get([shard.stop.remote() for shard in self.shards]))
+        return self._frozen
 
     def close(self) -> None:
         try:

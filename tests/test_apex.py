@@ -1,0 +1,295 @@
+"""Ape-X distributed actors (qlearn.distributed.apex): epsilons, the replay shard's
+acceptance, counting and n-step windows (in-process, no Ray), the options' checks, and on a
+local Ray instance: CartPole learns with 2 actors + learner; a killed actor is restarted,
+resumes sending, and nothing is counted twice."""
+
+import csv
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import qlearn
+from qlearn.agents import dqn
+from qlearn.cli import main
+from qlearn.distributed import apex
+from qlearn.errors import ConfigError
+
+NUM_ENVS = 2
+
+
+def test_apex_epsilons_by_hand():
+    # Horgan et al. (2018): eps_i = 0.4 ** (1 + 7 i / (N - 1)); N = 3: 0.4, 0.4**4.5, 0.4**8.
+    np.testing.assert_allclose(apex.actor_epsilons(3, 0.4, 7.0),
+                               [0.4, 0.016190861620062, 0.00065536], rtol=1e-6)
+    assert apex.actor_epsilons(1, 0.4, 7.0) == [0.4]
+    hp = apex.actor_hyperparams(dqn.hyperparams(dqn.DQNConfig()), 0.25)
+    assert float(hp["epsilon_start"]) == float(hp["epsilon_end"]) == 0.25
+    assert float(hp["learning_rate"]) == pytest.approx(dqn.DQNConfig().learning_rate)
+
+
+def test_sub_buffer_capacity_is_a_multiple_of_num_envs():
+    assert apex.sub_buffer_capacity(20_000, 3, 16) == 6_656  # 6666 -> 416 * 16
+    assert apex.sub_buffer_capacity(100, 2, 16) == 48
+
+
+class FakeActor:
+    """Windows of num_envs envs whose observations say (actor, env, episode, t); an env's
+    episode terminates or is truncated at a random length. Rows as host._vector_step."""
+
+    def __init__(self, actor_id, seed, window_steps=3):
+        self.actor_id, self.window_steps = actor_id, window_steps
+        self.rng = np.random.default_rng(seed)
+        self.episode = np.arange(NUM_ENVS) * 1000
+        self.t = np.zeros(NUM_ENVS)
+        self.length = self.rng.integers(1, 7, NUM_ENVS)
+        self.sequence = 0
+
+    def obs(self):
+        return np.stack([np.full(NUM_ENVS, self.actor_id), np.arange(NUM_ENVS),
+                         self.episode, self.t], axis=1).astype(np.float32)
+
+    def row(self):
+        obs = self.obs()
+        self.t = self.t + 1
+        done = self.t >= self.length
+        next_obs = self.obs()
+        terminated = done & (self.rng.random(NUM_ENVS) < 0.5)
+        row = {"obs": obs, "action": np.zeros(NUM_ENVS, np.int32),
+               "reward": np.ones(NUM_ENVS, np.float32), "terminated": terminated,
+               "next_obs": next_obs, "action_prob": np.ones(NUM_ENVS, np.float32),
+               "last": done, "valid": np.ones(NUM_ENVS, bool),
+               "first": self.t == 1, "episode_end": done}
+        self.episode = np.where(done, self.episode + 1, self.episode)
+        self.t = np.where(done, 0, self.t)
+        self.length = np.where(done, self.rng.integers(1, 7, NUM_ENVS), self.length)
+        return row
+
+    def window(self, incarnation):
+        rows = [self.row() for _ in range(self.window_steps)]
+        meta = {"actor_id": self.actor_id, "incarnation": incarnation,
+                "sequence": self.sequence, "finished_return_sum": 0.0, "finished_count": 0}
+        self.sequence += 1
+        return {k: np.stack([r[k] for r in rows]) for k in rows[0]}, meta
+
+
+def _shard(capacity=48, n_step=3, batch_size=64):
+    agent = dqn.DQN(dqn.DQNConfig(n_step=n_step, batch_size=batch_size, gamma=0.9), 2)
+    return apex.ReplayShard([0, 1], agent, NUM_ENVS, capacity, np.zeros(4, np.float32), 0.9)
+
+
+def test_sampled_n_step_windows_never_mix_actors_or_episodes():
+    import jax
+
+    shard = _shard()
+    actors = [FakeActor(0, 1), FakeActor(1, 2)]
+    incarnation = [shard.register(0), shard.register(1)]
+    rng = np.random.default_rng(0)
+    key = jax.random.PRNGKey(0)
+    checked_continuing = 0
+    for round_ in range(40):  # wraps the 48-slot buffers several times
+        i = int(rng.integers(2))
+        if round_ == 20:  # actor 0 restarts: a new incarnation, a fresh trajectory
+            incarnation[0] = shard.register(0)
+            actors[0] = FakeActor(0, 99)
+        assert shard.add(*actors[i].window(incarnation[i]))["accepted"]
+        key, sample_key = jax.random.split(key)
+        batches, _ = shard.sample(2, sample_key)
+        obs, next_obs = batches.transitions.obs, batches.transitions.next_obs
+        continues, last = batches.continues, batches.transitions.last
+        for k in range(obs.shape[2] - 1):
+            link = continues[:, :, k]
+            # A window continues only inside one actor, env and episode, one step on ...
+            for column in range(3):
+                np.testing.assert_array_equal(obs[:, :, k + 1, column][link],
+                                              obs[:, :, k, column][link])
+            np.testing.assert_array_equal(obs[:, :, k + 1, 3][link], obs[:, :, k, 3][link] + 1)
+            np.testing.assert_array_equal(next_obs[:, :, k][link], obs[:, :, k + 1][link])
+            # ... and never past an episode's last step.
+            assert not np.any(link & last[:, :, k])
+            checked_continuing += int(link.sum())
+        # Every step of a window carries the actor of its first step (each actor has its
+        # own sub-buffer), even where it does not continue.
+        np.testing.assert_array_equal(obs[..., 0], obs[:, :, :1, 0].repeat(obs.shape[2], 2))
+    assert checked_continuing > 1000
+    # The restart cut actor 0's newest row: no window joins the two incarnations.
+    assert shard.report()["cuts"] == 1
+
+
+def test_shard_accepts_each_window_once_and_counts_env_steps():
+    shard = _shard()
+    actor = FakeActor(0, 3, window_steps=2)
+    first = shard.register(0)
+    shard.register(1)
+    w0, m0 = actor.window(first)
+    w1, m1 = actor.window(first)
+    assert shard.add(w0, m0)["accepted"] and shard.add(w1, m1)["accepted"]
+    assert not shard.add(w1, m1)["accepted"]  # a retried add
+    assert not shard.add(w0, m0)["accepted"]
+    assert shard.stats()["accepted_steps"] == 2 * 2 * NUM_ENVS
+    second = shard.register(0)  # the actor restarted
+    assert second == first + 1
+    stale, stale_meta = actor.window(first)
+    assert not shard.add(stale, stale_meta)["accepted"]  # the old incarnation's window
+    actor.sequence = 1  # the new incarnation's window 0 went missing: cut, then accept
+    w, m = actor.window(second)
+    assert shard.add(w, m)["accepted"]
+    report = shard.report()
+    assert report["rejected"] == 3 and report["cuts"] == 2  # restart + gap
+    assert report["accepted_steps"] == 3 * 2 * NUM_ENVS == sum(a[3] for a in report["accepted"])
+    assert shard.stop() == report["accepted_steps"]
+    w, m = actor.window(second)
+    reply = shard.add(w, m)
+    assert reply["stop"] and not reply["accepted"]  # after the stop nothing more counts
+    assert shard.report()["accepted_steps"] == 3 * 2 * NUM_ENVS
+
+
+def test_back_pressure_bound_is_reported_to_actors():
+    shard = _shard()
+    actor = FakeActor(0, 4, window_steps=2)
+    incarnation = shard.register(0)
+    shard.stats(allowed_steps=5)
+    assert shard.add(*actor.window(incarnation))["ahead"] == 4 - 5
+    assert shard.add(*actor.window(incarnation))["ahead"] == 8 - 5
+    shard.stats(allowed_steps=100)
+    assert shard.status()["ahead"] < 0
+
+
+def test_apex_options_are_checked():
+    agent, train = qlearn.api.make_configs(env="CartPole-v1", loop="host")
+    for options, field in ((dict(num_actors=0), "num_actors"),
+                           (dict(num_actors=2, num_replay_shards=3), "num_replay_shards"),
+                           (dict(apex_epsilon=1.5), "apex_epsilon"),
+                           (dict(max_lag_steps=4), "max_lag_steps"),
+                           (dict(num_actors=1000), "buffer_size")):
+        with pytest.raises(ConfigError, match=field):
+            apex.validate(apex.ApexConfig(**options), agent, train)
+    with pytest.raises(ConfigError, match="distributed"):
+        qlearn.train(env="CartPole-v1", distributed="impala", total_steps=10)
+    with pytest.raises(ConfigError, match="loop"):
+        qlearn.train(env="CartPole-v1", distributed="apex", loop="jax_native")
+
+
+def test_cli_apex_flags_need_distributed(capsys):
+    assert main(["train", "--num-actors", "2"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == "qlearn: error: --num-actors=2: needs --distributed apex"
+    assert main(["train", "--distributed", "apex", "--num-replay-shards", "3"]) == 2
+    assert "--num-replay-shards=3" in capsys.readouterr().err
+
+
+def test_missing_ray_is_a_one_line_config_error(monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
+    with pytest.raises(ConfigError) as error:
+        apex._ray()
+    assert str(error.value) == ("distributed='apex': needs Ray; install it with "
+                                "pip install 'qlearn[ray]'")
+
+
+def test_only_the_apex_module_imports_ray():
+    src = Path(qlearn.__file__).parent
+    importers = [str(p.relative_to(src)) for p in src.rglob("*.py")
+                 if any(line.strip().startswith(("import ray", "from ray"))
+                        for line in p.read_text().splitlines())]
+    assert importers == ["distributed/apex.py"]
+    code = ("import sys, qlearn, qlearn.api, qlearn.cli, qlearn.distributed.apex; "
+            "qlearn.cli.build_parser(); assert 'ray' not in sys.modules")
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+# ----- on a local Ray instance -------------------------------------------------------------
+@pytest.fixture
+def local_ray(monkeypatch):
+    ray = pytest.importorskip("ray")
+    monkeypatch.setenv("RAY_AUTH_MODE", "disabled")
+    ray.init(num_cpus=4, include_dashboard=False, log_to_driver=False)
+    yield ray
+    ray.shutdown()
+
+
+@pytest.mark.slow
+def test_two_actors_and_a_learner_learn_cartpole(local_ray, tmp_path, capsys):
+    # Budget 40k env steps over both actors (20k each); random play lasts about 22 steps.
+    out = tmp_path / "apex"
+    code = main(["train", "--distributed", "apex", "--num-actors", "2", "--env", "CartPole-v1",
+                 "--total-steps", "40000", "--eval-period", "5000", "--out", str(out),
+                 "--no-progress"])
+    assert code == 0
+    config = json.loads((out / "config.json").read_text())
+    assert config["distributed"]["kind"] == "apex" and config["distributed"]["num_actors"] == 2
+    assert config["train"]["loop"] == "host"
+    for name in ("checkpoints/final.msgpack", "checkpoints/best.msgpack", "learning_curve.png"):
+        assert (out / name).exists(), name
+    with open(out / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert int(rows[-1]["step"]) >= 40_000
+    best = max(float(r["eval_return_mean"]) for r in rows)
+    assert best >= 150, [(r["step"], r["eval_return_mean"]) for r in rows]
+    # The run folder is the host loop's: it loads and evaluates as one.
+    assert qlearn.evaluate(out, episodes=2).shape == (1, 2)
+
+
+def _dummy_window(window_steps, num_envs):
+    shape = (window_steps, num_envs)
+    obs = np.zeros(shape + (4,), np.float32)
+    return {"obs": obs, "action": np.zeros(shape, np.int32), "reward": np.zeros(shape, np.float32),
+            "terminated": np.zeros(shape, bool), "next_obs": obs,
+            "action_prob": np.ones(shape, np.float32), "last": np.zeros(shape, bool),
+            "valid": np.ones(shape, bool), "first": np.zeros(shape, bool),
+            "episode_end": np.zeros(shape, bool)}
+
+
+@pytest.mark.slow
+def test_killed_actor_is_restarted_and_nothing_is_counted_twice(local_ray):
+    from qlearn.loops import host
+
+    ray = local_ray
+    agent, train = qlearn.api.make_configs(env="CartPole-v1", loop="host", total_steps=12_000,
+                                           eval_period=3_000, num_eval_episodes=2,
+                                           num_heldout_states=32)
+    config = apex.ApexConfig(num_actors=2)
+    trainer = apex.make_trainer(agent, train, config)
+    seen = {}
+
+    def on_chunk(view, metrics):
+        if seen:
+            return
+        seen["step"], seen["updates"] = int(view.step[0]), trainer.learner_updates
+        shard = trainer.shards[0]
+        ray.kill(trainer.actors[0], no_restart=False)
+        # The restarted actor registers a new incarnation and its windows are accepted.
+        deadline = time.monotonic() + 120
+        while not any(a[:2] == (0, 1) for a in ray.get(shard.report.remote())["accepted"]):
+            assert time.monotonic() < deadline, "the killed actor never resumed sending"
+            time.sleep(0.2)
+        # A window sent twice (a retried add) is rejected and not counted.
+        before = ray.get(shard.report.remote())
+        meta = {"actor_id": 1, "incarnation": 0, "sequence": 0, "finished_return_sum": 0.0,
+                "finished_count": 0}
+        reply = ray.get(shard.add.remote(_dummy_window(config.window_steps, train.num_envs),
+                                         meta))
+        seen["duplicate_accepted"] = reply["accepted"]
+        seen["rejected_before"] = before["rejected"]
+
+    try:
+        view, history = host.run(trainer, on_chunk=on_chunk)
+    finally:
+        trainer.close()
+    report = trainer.final_report["shards"][0]
+    keys = [a[:3] for a in report["accepted"]]
+    assert not seen["duplicate_accepted"] and report["rejected"] >= seen["rejected_before"] + 1
+    assert len(keys) == len(set(keys))  # each (actor, incarnation, sequence) once
+    # The counter is the number of distinct accepted transitions.
+    assert int(view.step[0]) == sum(a[3] for a in report["accepted"]) == report["accepted_steps"]
+    assert int(view.step[0]) >= train.total_steps
+    assert report["incarnation"] == {0: 1, 1: 0}
+    assert any(a[:2] == (0, 1) for a in report["accepted"])
+    # Training went on after the kill, at the configured replay ratio.
+    assert trainer.learner_updates > seen["updates"]
+    due = trainer._due(int(view.step[0]))
+    assert due - config.updates_per_call < trainer.learner_updates <= due
+    assert len(history) == 4 and all(np.isfinite(h["eval_return_mean"][0]) for h in history)
