@@ -477,7 +477,10 @@ class ApexTrainer:
         self.epsilons = actor_epsilons(apex.num_actors, apex.apex_epsilon, apex.apex_alpha)
         self._learn = jax.jit(self._learn_impl)
         self._update_target = jax.jit(self.agent.update_target)
-        self._heldout_q = jax.jit(self.agent.q_values)
+        # The greedy action's value on the held-out states, through the agent interface
+        # (DQN: max_a Q; QT-Opt: Q at the CEM action).
+        self._heldout_value = jax.jit(lambda params, obs, key, hp:
+                                      self.agent.greedy(params, obs, key, hp)[1])
         self.actors, self.shards, self.run_refs = [], [], []
         self._ray_started = False
         self.final_report = None
@@ -569,9 +572,10 @@ class ApexTrainer:
             returns = jnp.asarray(self.local.greedy_returns(state.agent.params, eval_seed),
                                   jnp.float32)
             state.evaluations += 1
+            state.key, value_key = jax.random.split(state.key)
             metrics = common.evaluation_metrics(
-                returns, jnp.max(self._heldout_q(state.agent.params, state.heldout_obs),
-                                 axis=-1),
+                returns, self._heldout_value(state.agent.params, state.heldout_obs, value_key,
+                                             hp),
                 jnp.float32(state.finished_return_sum), jnp.float32(state.finished_count),
                 loss_sum, jnp.float32(state.loss_count))
             state.best_params, state.best_eval_return = common.keep_best(
