@@ -148,6 +148,20 @@ def test_shard_accepts_each_window_once_and_counts_env_steps():
     assert shard.report()["accepted_steps"] == 3 * 2 * NUM_ENVS
 
 
+def test_batch_slots_pick_sources_in_proportion_to_their_size():
+    import jax
+
+    # [S=2 sources, M=2 batches, B=4000 slots]: source s holds the value s.
+    stacked = np.stack([np.zeros((2, 4000)), np.ones((2, 4000))])
+    only_second = apex._choose(stacked, np.array([0.0, 5.0], np.float32), jax.random.PRNGKey(0))
+    assert np.all(np.asarray(only_second) == 1)
+    mixed = np.asarray(apex._choose(stacked, np.array([1.0, 3.0], np.float32),
+                                    jax.random.PRNGKey(1)))
+    assert mixed.shape == (2, 4000) and abs(mixed.mean() - 0.75) < 0.02
+    single = apex._choose(stacked[:1], np.array([7.0], np.float32), jax.random.PRNGKey(2))
+    assert np.asarray(single).shape == (2, 4000)
+
+
 def test_back_pressure_bound_is_reported_to_actors():
     shard = _shard()
     actor = FakeActor(0, 4, window_steps=2)
@@ -251,7 +265,8 @@ def test_killed_actor_is_restarted_and_nothing_is_counted_twice(local_ray):
     agent, train = qlearn.api.make_configs(env="CartPole-v1", loop="host", total_steps=12_000,
                                            eval_period=3_000, num_eval_episodes=2,
                                            num_heldout_states=32)
-    config = apex.ApexConfig(num_actors=2)
+    # Two replay shards (one actor each), so the sharded path runs here too.
+    config = apex.ApexConfig(num_actors=2, num_replay_shards=2)
     trainer = apex.make_trainer(agent, train, config)
     seen = {}
 
@@ -259,19 +274,20 @@ def test_killed_actor_is_restarted_and_nothing_is_counted_twice(local_ray):
         if seen:
             return
         seen["step"], seen["updates"] = int(view.step[0]), trainer.learner_updates
-        shard = trainer.shards[0]
+        shard_0, shard_1 = (trainer.shards[trainer.shard_of[i]] for i in (0, 1))
+        assert shard_0 != shard_1
         ray.kill(trainer.actors[0], no_restart=False)
         # The restarted actor registers a new incarnation and its windows are accepted.
         deadline = time.monotonic() + 120
-        while not any(a[:2] == (0, 1) for a in ray.get(shard.report.remote())["accepted"]):
+        while not any(a[:2] == (0, 1) for a in ray.get(shard_0.report.remote())["accepted"]):
             assert time.monotonic() < deadline, "the killed actor never resumed sending"
             time.sleep(0.2)
         # A window sent twice (a retried add) is rejected and not counted.
-        before = ray.get(shard.report.remote())
+        before = ray.get(shard_1.report.remote())
         meta = {"actor_id": 1, "incarnation": 0, "sequence": 0, "finished_return_sum": 0.0,
                 "finished_count": 0}
-        reply = ray.get(shard.add.remote(_dummy_window(config.window_steps, train.num_envs),
-                                         meta))
+        reply = ray.get(shard_1.add.remote(_dummy_window(config.window_steps, train.num_envs),
+                                           meta))
         seen["duplicate_accepted"] = reply["accepted"]
         seen["rejected_before"] = before["rejected"]
 
@@ -279,15 +295,19 @@ def test_killed_actor_is_restarted_and_nothing_is_counted_twice(local_ray):
         view, history = host.run(trainer, on_chunk=on_chunk)
     finally:
         trainer.close()
-    report = trainer.final_report["shards"][0]
-    keys = [a[:3] for a in report["accepted"]]
-    assert not seen["duplicate_accepted"] and report["rejected"] >= seen["rejected_before"] + 1
+    reports = trainer.final_report["shards"]
+    accepted = [a for report in reports for a in report["accepted"]]
+    incarnations = {k: v for report in reports for k, v in report["incarnation"].items()}
+    keys = [a[:3] for a in accepted]
+    assert not seen["duplicate_accepted"]
+    assert reports[trainer.shard_of[1]]["rejected"] >= seen["rejected_before"] + 1
     assert len(keys) == len(set(keys))  # each (actor, incarnation, sequence) once
     # The counter is the number of distinct accepted transitions.
-    assert int(view.step[0]) == sum(a[3] for a in report["accepted"]) == report["accepted_steps"]
+    assert int(view.step[0]) == sum(a[3] for a in accepted) == sum(
+        report["accepted_steps"] for report in reports)
     assert int(view.step[0]) >= train.total_steps
-    assert report["incarnation"] == {0: 1, 1: 0}
-    assert any(a[:2] == (0, 1) for a in report["accepted"])
+    assert incarnations == {0: 1, 1: 0}
+    assert any(a[:2] == (0, 1) for a in accepted)
     # Training went on after the kill, at the configured replay ratio.
     assert trainer.learner_updates > seen["updates"]
     due = trainer._due(int(view.step[0]))

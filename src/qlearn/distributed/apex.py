@@ -637,7 +637,8 @@ class ApexTrainer:
         state.pending = None
         replies = ray.get(refs)
         self._absorb(state, [stats for _, stats in replies])
-        if any(batches is None for batches, _ in replies):
+        if any(batches is None for batches, _ in replies):  # a shard is still empty
+            time.sleep(_POLL_S)
             return
         m = self.apex.updates_per_call
         # Next batches in flight while this update runs.
