@@ -5,9 +5,13 @@ Prints JSON lines:
 
 * ``host``: the single-process host loop, env steps/s with its learning (one gradient
   step per 16 env steps) and acting alone (``_vector_step`` only).
-* ``apex`` (num_actors 1 and 2): env steps/s accepted by replay during a run, with the
-  learner (the driver) doing its updates at the same ratio; the learner's updates/s in
-  that run; per-actor rate.
+* ``apex`` (num_actors 1 and 2): env steps/s accepted by replay during a run (from the
+  first evaluation to the last), with the learner (the driver) doing its updates at the
+  same ratio; the learner's updates/s in that run; each actor's own rate (env steps sent
+  / its running seconds) and the fraction of them it waited on acknowledgements or
+  back-pressure. Then the same with ``max_lag_steps = 0`` (actors not held to the
+  learner's ratio; the accepted-rate figure then includes the learner's catch-up at the
+  end of each chunk, so read the actors' own rates).
 * ``costs``: per-window replay add (in-process shard), one learner call
   (``updates_per_call`` updates, compiled scan) on ready batches, and one sample request
   to a remote shard (Ray round trip, during a run).
@@ -22,6 +26,7 @@ The rates are wall-clock on whatever machine runs this; on a shared machine say 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import time
@@ -71,7 +76,7 @@ def jax_block(tree):
     jax.block_until_ready(tree)
 
 
-def apex_rates(num_actors: int, steps: int) -> dict:
+def apex_rates(num_actors: int, steps: int, max_lag_steps: int | None = None) -> dict:
     import jax
     import ray
 
@@ -83,6 +88,8 @@ def apex_rates(num_actors: int, steps: int) -> dict:
                                            eval_period=max(steps // 6, 1),
                                            num_eval_episodes=1, num_heldout_states=32)
     config = apex.ApexConfig(num_actors=num_actors)
+    if max_lag_steps is not None:
+        config = dataclasses.replace(config, max_lag_steps=max_lag_steps)
     trainer = apex.make_trainer(agent, train, config)
     marks, sample_s, add_s = [], [], []
 
@@ -117,7 +124,13 @@ def apex_rates(num_actors: int, steps: int) -> dict:
         trainer.close()
     (t0, s0, u0), (t1, s1, u1) = marks[0], marks[-1]
     rate = (s1 - s0) / (t1 - t0)
+    actors = [a for a in trainer.final_report["actors"] if a.get("seconds")]
     return _emit(kind="apex", num_actors=num_actors, num_envs_per_actor=train.num_envs,
+                 max_lag_steps=config.max_lag_steps,
+                 actor_self_timed_env_steps_per_s=[round(a["timed_steps"] / a["seconds"])
+                                                   for a in actors],
+                 actor_waited_fraction=[round(a["waited_seconds"] / a["seconds"], 3)
+                                        for a in actors],
                  env_steps=s1 - s0, seconds=round(t1 - t0, 2), env_steps_per_s=round(rate),
                  env_steps_per_s_per_actor=round(rate / num_actors),
                  learner_updates_per_s=round((u1 - u0) / (t1 - t0)),
@@ -245,6 +258,8 @@ def main() -> None:
     ray.init(num_cpus=4, include_dashboard=False, log_to_driver=False)
     try:
         runs = {n: apex_rates(n, args.steps) for n in (1, 2)}
+        for n in (1, 2):  # actors free of the learner's ratio (max_lag_steps = 0)
+            apex_rates(n, args.steps, max_lag_steps=0)
     finally:
         ray.shutdown()
     cost = costs()

@@ -313,3 +313,26 @@ def test_killed_actor_is_restarted_and_nothing_is_counted_twice(local_ray):
     due = trainer._due(int(view.step[0]))
     assert due - config.updates_per_call < trainer.learner_updates <= due
     assert len(history) == 4 and all(np.isfinite(h["eval_return_mean"][0]) for h in history)
+
+
+@pytest.mark.slow
+def test_actors_free_of_the_learner_run_past_several_chunks(local_ray):
+    # max_lag_steps = 0: actors are not held to the learner's ratio and may pass
+    # total_steps while chunks of the plan remain; the count freezes there, the learner
+    # does the updates due at the frozen count, and every planned evaluation happens.
+    from qlearn.loops import host
+
+    agent, train = qlearn.api.make_configs(env="CartPole-v1", loop="host", total_steps=3_000,
+                                           eval_period=500, num_eval_episodes=1,
+                                           num_heldout_states=16, learning_starts=256)
+    trainer = apex.make_trainer(agent, train, apex.ApexConfig(num_actors=1, max_lag_steps=0))
+    plans = trainer.chunk_plans(0)
+    try:
+        view, history = host.run(trainer)
+    finally:
+        trainer.close()
+    assert len(history) == len(plans) and all(h["evaluated"][0] for h in history)
+    final = int(view.step[0])
+    assert final >= train.total_steps
+    assert final == trainer.final_report["accepted_steps"]
+    assert trainer._due(final) - 4 < trainer.learner_updates <= trainer._due(final)

@@ -399,7 +399,11 @@ class Actor:
         ray = _ray()
         inflight = collections.deque()
         state, period = self.state, self.apex.param_sync_period
+        self.started, self.waited = None, 0.0
         while True:
+            if self.sequence == 1:  # timed from the first window on (compiling excluded)
+                self.started, self.sent_at_start = time.perf_counter(), self.sent_steps
+                self.waited = 0.0
             before = state.step
             rows = [self.trainer._vector_step(state, self.hp)
                     for _ in range(self.apex.window_steps)]
@@ -413,6 +417,7 @@ class Actor:
             self.sent_steps += state.step - before
             if state.step // period > before // period:
                 self._sync_params(ray)
+            waiting = time.perf_counter()
             while len(inflight) >= self.apex.max_inflight_windows:
                 reply = ray.get(inflight.popleft())
                 while reply["ahead"] > 0 and not reply["stop"]:
@@ -420,10 +425,18 @@ class Actor:
                     reply = ray.get(self.shard.status.remote())
                 if reply["stop"]:
                     return self.summary()
+            self.waited += time.perf_counter() - waiting
 
     def summary(self) -> dict:
+        """Windows and env steps sent by this incarnation; from its first window on, the
+        steps sent, the seconds running and the seconds waited on acknowledgements and
+        back-pressure."""
+        timed = self.started is not None
         return {"actor_id": self.actor_id, "incarnation": self.incarnation,
-                "windows": self.sequence, "sent_steps": self.sent_steps}
+                "windows": self.sequence, "sent_steps": self.sent_steps,
+                "timed_steps": self.sent_steps - self.sent_at_start if timed else 0,
+                "seconds": time.perf_counter() - self.started if timed else 0.0,
+                "waited_seconds": self.waited}
 
     def ping(self) -> int:
         return self.incarnation
@@ -537,13 +550,16 @@ class ApexTrainer:
         count.
         """
         start, num_iterations, evaluate = plan
-        end = max(start + num_iterations * self.iteration_steps, state.step)
+        planned_end = start + num_iterations * self.iteration_steps
+        end = max(planned_end, state.step)
         target = None  # updates to finish the chunk with, fixed once the end is reached
         while True:
             self._check_actors()
-            if target is None and state.step >= end:
-                if end >= self.train_config.total_steps:
-                    state.step = self._freeze()  # the final count; no window is lost
+            if target is None and (state.step >= end or self._frozen is not None):
+                if state.step >= self.train_config.total_steps:
+                    # The final count (no window is lost); later chunks of the plan, if
+                    # the actors got this far early, only evaluate.
+                    state.step = self._freeze()
                 # The updates due at this count are done before the chunk ends (the
                 # host loop's ratio), whatever the actors add meanwhile.
                 target = self._due(state.step)
@@ -561,7 +577,7 @@ class ApexTrainer:
                         raise RuntimeError(f"apex: no window accepted for {STALL_TIMEOUT_S} s "
                                            f"(step {state.step})")
                     time.sleep(_POLL_S)
-        if state.step >= self.train_config.total_steps:
+        if planned_end >= self.train_config.total_steps:  # the run's last chunk
             self.stop()
         self.learner_updates = state.updates
         loss_sum = jnp.asarray(state.loss_sum, jnp.float32)
