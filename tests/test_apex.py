@@ -336,3 +336,6 @@ def test_actors_free_of_the_learner_run_past_several_chunks(local_ray):
     assert final >= train.total_steps
     assert final == trainer.final_report["accepted_steps"]
     assert trainer._due(final) - 4 < trainer.learner_updates <= trainer._due(final)
+    # The actor pulled parameters the learner published after its start.
+    (actor,) = trainer.final_report["actors"]
+    assert actor["params_version"] > 0 and actor["sent_steps"] >= final

@@ -264,8 +264,9 @@ class ReplayShard:
         """Store a window of rows [steps, num_envs] unless it was accepted before.
 
         ``meta``: actor_id, incarnation, sequence, finished_return_sum, finished_count.
-        Returns {"accepted": bool, "ahead": env steps past the back-pressure bound (> 0:
-        pause), "stop": the run is over}.
+        Returns {"accepted": bool, "params": (version, [ref]) of the newest published
+        parameters, "ahead": env steps past the back-pressure bound (> 0: pause), "stop":
+        the run is over}.
         """
         actor, incarnation, sequence = meta["actor_id"], meta["incarnation"], meta["sequence"]
         if self.stopping:  # the count is final: nothing more is stored or counted
@@ -285,7 +286,9 @@ class ReplayShard:
             self.finished_count += int(meta["finished_count"])
         else:
             self.rejected += 1
-        return {"accepted": fresh, **self.status()}
+        # The newest parameters' reference rides along, so an actor's sync needs no call.
+        return {"accepted": fresh, "params": (self.params_version, self.params_refs),
+                **self.status()}
 
     def status(self) -> dict:
         return {"ahead": self.accepted_steps - self.allowed_steps, "stop": self.stopping}
@@ -387,8 +390,10 @@ class Actor:
         self.sent_steps = 0
         self._sync_params(ray)
 
-    def _sync_params(self, ray) -> None:
-        version, refs = ray.get(self.shard.params.remote())
+    def _sync_params(self, ray, newest=None) -> None:
+        """Adopt the newest published parameters; ``newest``: (version, [ref]) from an add's
+        reply, else asked of the shard."""
+        version, refs = newest if newest is not None else ray.get(self.shard.params.remote())
         if refs is not None and version > self.params_version:
             params = jax.tree_util.tree_map(jnp.asarray, ray.get(refs[0]))
             self.state.agent = self.state.agent.replace(params=params)
@@ -400,6 +405,7 @@ class Actor:
         inflight = collections.deque()
         state, period = self.state, self.apex.param_sync_period
         self.started, self.waited = None, 0.0
+        newest = None  # (version, [ref]) of the newest parameters, from the last reply
         while True:
             if self.sequence == 1:  # timed from the first window on (compiling excluded)
                 self.started, self.sent_at_start = time.perf_counter(), self.sent_steps
@@ -416,10 +422,11 @@ class Actor:
             self.sequence += 1
             self.sent_steps += state.step - before
             if state.step // period > before // period:
-                self._sync_params(ray)
+                self._sync_params(ray, newest)
             waiting = time.perf_counter()
             while len(inflight) >= self.apex.max_inflight_windows:
                 reply = ray.get(inflight.popleft())
+                newest = reply.get("params", newest)
                 while reply["ahead"] > 0 and not reply["stop"]:
                     time.sleep(0.005)
                     reply = ray.get(self.shard.status.remote())
@@ -430,13 +437,13 @@ class Actor:
     def summary(self) -> dict:
         """Windows and env steps sent by this incarnation; from its first window on, the
         steps sent, the seconds running and the seconds waited on acknowledgements and
-        back-pressure."""
+        back-pressure; the version of the parameters it acts with."""
         timed = self.started is not None
         return {"actor_id": self.actor_id, "incarnation": self.incarnation,
                 "windows": self.sequence, "sent_steps": self.sent_steps,
                 "timed_steps": self.sent_steps - self.sent_at_start if timed else 0,
                 "seconds": time.perf_counter() - self.started if timed else 0.0,
-                "waited_seconds": self.waited}
+                "waited_seconds": self.waited, "params_version": self.params_version}
 
     def ping(self) -> int:
         return self.incarnation
