@@ -91,7 +91,7 @@ def apex_rates(num_actors: int, steps: int, max_lag_steps: int | None = None) ->
     if max_lag_steps is not None:
         config = dataclasses.replace(config, max_lag_steps=max_lag_steps)
     trainer = apex.make_trainer(agent, train, config)
-    marks, sample_s, add_s = [], [], []
+    marks, sample_s, add_s, submit_s, params_s = [], [], [], [], []
 
     def on_chunk(view, metrics):
         marks.append((time.perf_counter(), int(view.step[0]), trainer.learner_updates))
@@ -117,6 +117,17 @@ def apex_rates(num_actors: int, steps: int, max_lag_steps: int | None = None) ->
                 start = time.perf_counter()
                 ray.get(trainer.shards[0].add.remote(window, meta))
                 add_s.append(time.perf_counter() - start)
+            # What an actor itself pays per window: submitting the add (not awaiting it),
+            # and fetching published parameters from the local object store.
+            start = time.perf_counter()
+            refs = [trainer.shards[0].add.remote(window, meta) for _ in range(20)]
+            submit_s.append((time.perf_counter() - start) / 20)
+            ray.get(refs)
+            _, params_refs = ray.get(trainer.shards[0].params.remote())
+            for _ in range(10):
+                start = time.perf_counter()
+                ray.get(params_refs[0])
+                params_s.append(time.perf_counter() - start)
 
     try:
         host.run(trainer, on_chunk=on_chunk)
@@ -136,7 +147,11 @@ def apex_rates(num_actors: int, steps: int, max_lag_steps: int | None = None) ->
                  learner_updates_per_s=round((u1 - u0) / (t1 - t0)),
                  remote_sample_ms=round(1e3 * float(np.median(sample_s)), 2) if sample_s
                  else None,
-                 remote_add_ms=round(1e3 * float(np.median(add_s)), 2) if add_s else None)
+                 remote_add_ms=round(1e3 * float(np.median(add_s)), 2) if add_s else None,
+                 add_submit_ms=round(1e3 * float(np.median(submit_s)), 3) if submit_s
+                 else None,
+                 params_get_ms=round(1e3 * float(np.median(params_s)), 3) if params_s
+                 else None)
 
 
 def costs() -> dict:
@@ -203,7 +218,7 @@ def costs() -> dict:
 
 
 def estimate(per_actor: float, cost: dict, add_call_ms: float, sample_call_ms: float,
-             num_actors: int = 64, updates_per_call: int = 64) -> dict:
+             num_actors: int = 64, updates_per_call: int = 64, actor_rate: str = "") -> dict:
     """Throughput of 1 learner + ``num_actors`` actor CPUs from measured unit costs.
 
     ``add_call_ms``: Ray's share of one add round trip (measured minus the in-process add),
@@ -223,7 +238,8 @@ def estimate(per_actor: float, cost: dict, add_call_ms: float, sample_call_ms: f
         + sample_call_ms / updates_per_call
     learner_updates = 1e3 / per_update_ms
     return _emit(
-        kind="estimate", num_actors=num_actors, actor_env_steps_per_s=round(actors),
+        kind="estimate", num_actors=num_actors, actor_rate=actor_rate,
+        per_actor_env_steps_per_s=round(per_actor), actor_env_steps_per_s=round(actors),
         replay_shard_env_steps_per_s=round(shard_steps_per_s), replay_shards_needed=shards,
         learner_updates_per_s=round(learner_updates),
         learner_updates_needed_at_ratio=round(actors / steps_per_update),
@@ -231,8 +247,8 @@ def estimate(per_actor: float, cost: dict, add_call_ms: float, sample_call_ms: f
         bottleneck="actors" if actors <= learner_updates * steps_per_update else "learner",
         learner_updates_per_call=updates_per_call,
         assumptions=(
-            f"each of {num_actors} actor CPUs runs at the per-actor rate measured with 1 "
-            f"actor here (Ray overhead included; no gain assumed from a dedicated core); a "
+            f"each of {num_actors} actor CPUs runs at {per_actor:.0f} env steps/s "
+            f"({actor_rate}; see main()), scaling linearly; a "
             f"shard serves adds one at a time at the measured in-process add cost + "
             f"{add_call_ms:.2f} ms of Ray per window; the learner's cost per update is the "
             f"compute and sampling cost measured here plus 1/{updates_per_call} of one "
@@ -258,8 +274,8 @@ def main() -> None:
     ray.init(num_cpus=4, include_dashboard=False, log_to_driver=False)
     try:
         runs = {n: apex_rates(n, args.steps) for n in (1, 2)}
-        for n in (1, 2):  # actors free of the learner's ratio (max_lag_steps = 0)
-            apex_rates(n, args.steps, max_lag_steps=0)
+        # Actors free of the learner's ratio (max_lag_steps = 0).
+        free = {n: apex_rates(n, args.steps, max_lag_steps=0) for n in (1, 2)}
     finally:
         ray.shutdown()
     cost = costs()
@@ -270,9 +286,20 @@ def main() -> None:
         apex_2_over_apex_1=round(runs[2]["env_steps_per_s"] / runs[1]["env_steps_per_s"], 3))
     sample_call_ms = max(0.0, runs[1]["remote_sample_ms"] - cost["replay_sample_ms_per_call"])
     add_call_ms = max(0.0, runs[1]["remote_add_ms"] - cost["replay_add_ms_per_window"])
-    for updates_per_call in (cost["updates_per_call"], 64):
-        estimate(runs[1]["env_steps_per_s_per_actor"], cost, add_call_ms, sample_call_ms,
-                 updates_per_call=updates_per_call)
+    # Per-actor rates: (a) measured here, the 1-actor run free of the learner's ratio
+    # (its own timing, acknowledgement waits included; the actor shares 2 cores with the
+    # learner, the replay shard and Ray); (b) a dedicated core: the host loop's in-process
+    # acting rate plus what an actor pays per window (submitting the add, and a
+    # parameter fetch every param_sync_period = 400 env steps).
+    measured = free[1]["actor_self_timed_env_steps_per_s"][0]
+    window = cost["window_env_steps"]
+    per_window_ms = (1e3 * window / host["env_steps_per_s_acting"] + runs[1]["add_submit_ms"]
+                     + runs[1]["params_get_ms"] * window / 400)
+    dedicated = 1e3 * window / per_window_ms
+    for label, per_actor in (("measured_here", measured), ("dedicated_core", dedicated)):
+        for updates_per_call in (cost["updates_per_call"], 64):
+            estimate(per_actor, cost, add_call_ms, sample_call_ms,
+                     updates_per_call=updates_per_call, actor_rate=label)
 
 
 if __name__ == "__main__":
