@@ -3,8 +3,10 @@
 
 ``qlearn train --algo dqn|qt_opt``: every field of the chosen agent config (DQNConfig,
 QTOptConfig) and of TrainConfig is a flag (``learning_rate`` -> ``--learning-rate``;
-``num_seeds`` is ``--seeds``). Bad input is one line on stderr and exit status 2, before
-anything is compiled or written.
+``num_seeds`` is ``--seeds``). ``--distributed apex`` runs it with Ape-X actors on Ray
+(``qlearn.distributed.apex``), whose ``ApexConfig`` fields are flags too (``--num-actors``,
+...). Bad input is one line on stderr and exit status 2, before anything is compiled or
+written.
 """
 
 from __future__ import annotations

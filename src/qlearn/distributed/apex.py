@@ -445,9 +445,6 @@ class Actor:
                 "seconds": time.perf_counter() - self.started if timed else 0.0,
                 "waited_seconds": self.waited, "params_version": self.params_version}
 
-    def ping(self) -> int:
-        return self.incarnation
-
 
 @dataclasses.dataclass
 class ApexState:
@@ -503,8 +500,8 @@ class ApexTrainer:
                                       self.agent.greedy(params, obs, key, hp)[1])
         self.actors, self.shards, self.run_refs = [], [], []
         self._ray_started = False
-        self.final_report = None
-        self.learner_updates = 0
+        self.final_report = None  # after stop(): the shards' and actors' reports
+        self.learner_updates = 0  # gradient steps done, as of the last chunk
         self._frozen = None
 
     # ----- the trainer interface of host.run ---------------------------------------------
@@ -641,7 +638,7 @@ class ApexTrainer:
         return [(covered + lag) * len(ids) / self.apex.num_actors for ids in self.shard_actors]
 
     def _request(self, state: ApexState):
-        ray = _ray()
+        """One sample request per shard, each with its own split of the learner's key."""
         state.key, *keys = jax.random.split(state.key, len(self.shards) + 1)
         return [shard.sample.remote(self.apex.updates_per_call, key, allowed)
                 for shard, key, allowed in zip(self.shards, keys, self._allowed(state))]
