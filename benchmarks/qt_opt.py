@@ -3,11 +3,14 @@
     python benchmarks/qt_opt.py --part online    # 5 vmapped seeds, 50k env steps each
     python benchmarks/qt_opt.py --part cem       # cost of the CEM inside one update
     python benchmarks/qt_opt.py --part offline   # 100k random transitions -> offline QT-Opt
-    python benchmarks/qt_opt.py                  # all three
+    python benchmarks/qt_opt.py --part host      # Gymnasium's Pendulum-v1 on the host loop
+    python benchmarks/qt_opt.py                  # all four
 
 Targets (issue 7): greedy evaluation mean over 10 episodes >= -200 within 50k env steps
 for at least 4 of 5 seeds; the CEM cost per update; offline, the learned policy's return
-beside the behaviour (random) policy's.
+beside the behaviour (random) policy's. ``host`` runs the same defaults on Gymnasium's
+Pendulum-v1 (any Gymnasium Box env takes this path), one seed per run, as the host loop
+trains one seed at a time.
 """
 
 from __future__ import annotations
@@ -56,6 +59,22 @@ def online(seeds: int, steps: int) -> None:
         "seeds_reaching_target": sum(s["first_step_at_target"] is not None for s in per_seed),
         "seeds_final_at_target": sum(s["final_eval"] >= TARGET for s in per_seed),
         "wall_s": round(wall, 1), "per_seed": per_seed}), flush=True)
+
+
+def host(seeds: int, steps: int) -> None:
+    per_seed, walls = [], []
+    for seed in range(seeds):
+        start = time.perf_counter()
+        result = qlearn.train(QTOptConfig(), env=ENV, loop="host", seed=seed,
+                              total_steps=steps, eval_period=2_000, num_eval_episodes=10)
+        walls.append(time.perf_counter() - start)
+        per_seed.append(dict(_per_seed(result.metrics, 1)[0], seed=seed))
+    print(json.dumps({
+        "part": "host", "env": f"{ENV} (Gymnasium)", "loop": "host", "seeds": seeds,
+        "env_steps": steps, "config": "QTOptConfig() defaults, TrainConfig defaults (16 envs)",
+        "seeds_reaching_target": sum(s["first_step_at_target"] is not None for s in per_seed),
+        "seeds_final_at_target": sum(s["final_eval"] >= TARGET for s in per_seed),
+        "wall_s_per_seed": [round(w, 1) for w in walls], "per_seed": per_seed}), flush=True)
 
 
 def _critic_macs(config: QTOptConfig, obs_size: int, action_size: int) -> int:
@@ -141,7 +160,7 @@ def offline(seeds: int, steps: int, transitions: int) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--part", choices=("all", "online", "cem", "offline"), default="all")
+    parser.add_argument("--part", choices=("all", "online", "cem", "offline", "host"), default="all")
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--steps", type=int, default=50_000)
     parser.add_argument("--transitions", type=int, default=100_000)
@@ -153,6 +172,8 @@ def main() -> None:
         online(args.seeds, args.steps)
     if args.part in ("all", "offline"):
         offline(args.seeds, args.steps, args.transitions)
+    if args.part in ("all", "host"):
+        host(args.seeds, args.steps)
 
 
 if __name__ == "__main__":

@@ -4,6 +4,7 @@ probe with known Q, offline learning that never collects, and the command line."
 import dataclasses
 import json
 
+import gymnasium as gym
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -327,3 +328,84 @@ def test_gymnax_box_envs_take_qt_opt_with_their_bounds_and_refuse_dqn(env_id, bo
     np.testing.assert_array_equal(trainer.agent.high, [bound])
     with pytest.raises(qlearn.ConfigError, match="has a continuous action space"):
         make_train(qlearn.DQNConfig(), TrainConfig(env=env_id))
+
+
+# ----- QT-Opt on the host loop (Gymnasium Box envs) ---------------------------------------
+class GymContinuousTwoStep(gym.Env):
+    """Probe-ContinuousTwoStep as a Gymnasium env: obs [1, 0] then [0, 1], reward
+    1 - (a - c_t)^2 with c = -0.5 then +0.5, terminated after the second step."""
+
+    observation_space = gym.spaces.Box(0.0, 1.0, (2,), np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def __init__(self, render_mode=None):
+        self.render_mode = render_mode
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.array(FIRST), {}
+
+    def step(self, action):
+        centre = ContinuousTwoStep.optimal_actions[self.t]
+        reward = 1.0 - (float(np.asarray(action).reshape(())) - centre) ** 2
+        self.t += 1
+        return np.array(SECOND), reward, self.t == 2, False, {}
+
+
+HOST_PROBE = "QlearnTest/ContinuousTwoStep-v0"
+
+
+@pytest.fixture(scope="module")
+def host_probe():
+    if HOST_PROBE not in gym.registry:
+        gym.register(HOST_PROBE, entry_point=GymContinuousTwoStep, max_episode_steps=10)
+    return HOST_PROBE
+
+
+def test_gymnasium_box_probe_on_the_host_loop_converges_to_the_known_q(host_probe):
+    result = qlearn.train(PROBE_CONFIG, env=host_probe, loop="host", total_steps=8_000,
+                          eval_period=8_000, **PROBE_RUN)
+    (q_first, q_second), greedy = _learned_q(PROBE_CONFIG, result.params)
+    true_first, true_second = _true_q()
+    np.testing.assert_allclose(q_second, true_second, atol=0.1)
+    np.testing.assert_allclose(q_first, true_first, atol=0.15)
+    np.testing.assert_allclose(greedy, [-0.5, 0.5], atol=0.1)
+    assert result.metrics[-1]["eval_return_mean"] == pytest.approx(2.0, abs=0.02)
+    # held-out max-Q is Q_1 at the CEM argmax: 1 + gamma at s0, 1 at s1
+    assert 1.0 - 0.1 < result.metrics[-1]["avg_max_q"] < 1.0 + GAMMA + 0.15
+
+
+def test_host_loop_takes_gymnasium_box_envs_for_qt_opt_and_refuses_mismatches(host_probe):
+    from qlearn.loops import host
+
+    trainer = host.make_train(QTOptConfig(), TrainConfig(env="Pendulum-v1", loop="host"))
+    np.testing.assert_array_equal(trainer.agent.low, [-2.0])
+    np.testing.assert_array_equal(trainer.agent.high, [2.0])
+    trainer.close()
+    with pytest.raises(qlearn.ConfigError, match="QT-Opt needs continuous"):
+        host.make_train(QTOptConfig(), TrainConfig(env="CartPole-v1", loop="host"))
+    with pytest.raises(qlearn.ConfigError, match="DQN needs discrete"):
+        host.make_train(qlearn.DQNConfig(), TrainConfig(env=host_probe, loop="host"))
+    unbounded = lambda: gym.wrappers.TransformAction(
+        GymContinuousTwoStep(), lambda a: a, gym.spaces.Box(-np.inf, np.inf, (1,), np.float32))
+    with pytest.raises(qlearn.ConfigError, match="finite bounds"):
+        host.make_train(QTOptConfig(), TrainConfig(env="Unbounded", loop="host"), env=unbounded)
+
+
+def test_cli_qt_opt_on_gymnasium_pendulum_writes_and_evaluates_a_run(tmp_path, capsys):
+    out = tmp_path / "pendulum"
+    code = cli.main(["train", "--algo", "qt_opt", "--env", "Pendulum-v1", "--loop", "host",
+                     "--total-steps", "1024", "--eval-period", "512", "--learning-starts",
+                     "256", "--num-envs", "4", "--num-eval-episodes", "1",
+                     "--num-heldout-states", "16", "--out", str(out), "--no-progress"])
+    assert code == 0, capsys.readouterr().err
+    config = json.loads((out / "config.json").read_text())
+    assert config["algo"] == "qt_opt" and config["train"]["loop"] == "host"
+    rows = (out / "metrics.csv").read_text().strip().splitlines()
+    assert len(rows) == 1 + 2
+    capsys.readouterr()
+    assert cli.main(["evaluate", str(out), "--episodes", "2", "--video",
+                     str(out / "episode.gif")]) == 0
+    assert "all seeds: mean" in capsys.readouterr().out
+    assert (out / "episode.gif").stat().st_size > 0  # Gymnasium's renderer (pygame)

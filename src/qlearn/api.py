@@ -154,8 +154,8 @@ def train(config=None, *, env: str = "CartPole-v1", seeds: int = 1,
           out: str | Path | None = None, progress: bool = False, tensorboard: bool = True,
           on_chunk: Callable[[list[dict]], None] | None = None, **train_options) -> TrainResult:
     """Train DQN or QT-Opt: on a JAX-native environment, one vmapped program for all
-    seeds; DQN on a Gymnasium one (``loop="host"``, or any id gymnax does not know), the
-    host loop.
+    seeds; on a Gymnasium one (``loop="host"``, or any id gymnax does not know), the host
+    loop, one seed.
 
     With ``offline="DATA"`` (a dataset from ``collect``) the agent learns from the dataset
     only and the env is used just for the greedy evaluations.

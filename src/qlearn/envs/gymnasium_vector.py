@@ -62,11 +62,3 @@ def autoreset_mode(envs: VectorEnv) -> AutoresetMode:
         "autoreset_mode", AutoresetMode.NEXT_STEP)
     return AutoresetMode(mode) if not isinstance(mode, AutoresetMode) else mode
 
-
-def discrete_actions(envs: VectorEnv, label) -> int:
-    """Number of discrete actions, or a one-line ConfigError."""
-    space = envs.single_action_space
-    if not isinstance(space, gym.spaces.Discrete):
-        raise ConfigError("env", label, f"has action space {type(space).__name__}; DQN needs "
-                          f"discrete actions")
-    return int(space.n)

@@ -1,11 +1,13 @@
-"""DQN on any Gymnasium environment with discrete actions, stepped on the host.
+"""DQN on any Gymnasium environment with discrete actions, and QT-Opt on any with a
+box action space, stepped on the host.
 
 The environments (``gymnasium.vector`` envs, or Atari with DQN's preprocessing) run in
 Python; everything else is compiled: batched acting is one jitted call per vector step,
 and at the end of each collection window one jitted call adds the window to replay, runs
 its gradient steps (a ``lax.scan`` beyond ``MAX_UNROLLED_UPDATES`` of them, else traced in
 sequence, see ``_learn_impl``) and updates the target network when due. Same
-agent (``qlearn.agents.dqn``), same chunk plan, metrics and best-parameter bookkeeping
+agents (``qlearn.agents.dqn``, ``qlearn.agents.qt_opt``, through the agent interface
+of ``qlearn.loops.jax_native.Trainer``), same chunk plan, metrics and best-parameter bookkeeping
 (``qlearn.loops.common``) as the JAX-native loop, and the same callback contract for the
 API's run folder.
 
@@ -27,12 +29,14 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Callable
 
+import gymnasium as gym
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from qlearn.agents import dqn
+from qlearn.agents import dqn, qt_opt
+from qlearn.agents.registry import hyperparams
 from qlearn.core import seeding
 from qlearn.envs import atari, gymnasium_vector
 from qlearn.errors import ConfigError
@@ -47,10 +51,27 @@ DEFAULT_EVAL_STEP_LIMIT = 100_000
 _TRANSITION_FIELDS = {f.name for f in dataclasses.fields(uniform.Transition)}
 
 
-def validate(agent: dqn.DQNConfig, run: jax_native.TrainConfig, env=None) -> None:
+def build_agent(agent_config, space: gym.Space, label):
+    """The agent of a config for a Gymnasium action space; a one-line ConfigError when
+    the kinds do not match (DQN needs ``Discrete`` actions, QT-Opt a bounded 1-D ``Box``)."""
+    if isinstance(agent_config, qt_opt.QTOptConfig):
+        if not isinstance(space, gym.spaces.Box):
+            raise ConfigError("env", label, f"has action space {type(space).__name__}; "
+                              f"QT-Opt needs continuous (box) actions")
+        if len(space.shape) != 1 or not (np.all(np.isfinite(space.low))
+                                         and np.all(np.isfinite(space.high))):
+            raise ConfigError("env", label, f"has a box action space of shape "
+                              f"{tuple(space.shape)} with bounds [{space.low}, {space.high}]; "
+                              f"QT-Opt needs a 1-D box with finite bounds")
+        return qt_opt.QTOpt(agent_config, space.low, space.high)
+    if not isinstance(space, gym.spaces.Discrete):
+        raise ConfigError("env", label, f"has action space {type(space).__name__}; "
+                          f"DQN needs discrete actions")
+    return dqn.DQN(agent_config, int(space.n))
+
+
+def validate(agent, run: jax_native.TrainConfig, env=None) -> None:
     """Check both configs for the host loop; raises ConfigError (one line)."""
-    if not isinstance(agent, dqn.DQNConfig):
-        raise ConfigError("algo", type(agent).__name__, "the host loop runs DQN only")
     jax_native.validate(agent, run, host=True)
     if run.offline:
         raise ConfigError("offline", run.offline, "is supported on the jax_native loop only")
@@ -63,13 +84,11 @@ def validate(agent: dqn.DQNConfig, run: jax_native.TrainConfig, env=None) -> Non
                                            run.repeat_action_probability)
     probe = factory()
     try:
-        space = probe.action_space
-        if not hasattr(space, "n"):
-            raise ConfigError("env", run.env, f"has action space {type(space).__name__}; "
-                              f"DQN needs discrete actions")
-        problem = check_observation(agent.network, probe.observation_space.shape)
+        build_agent(agent, probe.action_space, run.env)
+        network = getattr(agent, "network", None)  # QT-Opt: MLP critics on flat obs
+        problem = network and check_observation(network, probe.observation_space.shape)
         if problem:
-            raise ConfigError("network", agent.network, f"{problem} (env {run.env})")
+            raise ConfigError("network", network, f"{problem} (env {run.env})")
     finally:
         probe.close()
 
@@ -86,11 +105,12 @@ class UniformReplay:
     ``num_envs`` slots on: true while every row is valid (same-step autoreset).
     """
 
-    def __init__(self, agent: dqn.DQN, num_envs: int):
+    def __init__(self, agent, num_envs: int):
         self.agent, self.num_envs = agent, num_envs
 
     def init(self, example_obs, capacity: int, num_envs: int):
-        example = _transition(obs=example_obs, action=jnp.int32(0), reward=jnp.float32(0),
+        example = _transition(obs=example_obs, action=self.agent.example_action(),
+                              reward=jnp.float32(0),
                               discount=jnp.float32(0), next_obs=example_obs,
                               action_prob=jnp.float32(0), last=jnp.bool_(False))
         return uniform.init(example, capacity)
@@ -159,7 +179,7 @@ class HostView:
     """What the API's callback sees of a host run, with a leading seed axis of 1 like the
     JAX-native runner: parameters, optimiser state, best parameters, the step count."""
 
-    agent: dqn.DQNState
+    agent: Any  # the agent's state (dqn.DQNState, qt_opt.QTOptState)
     best_params: Any
     best_eval_return: jax.Array
     step: jax.Array
@@ -169,7 +189,7 @@ class HostView:
 class HostState:
     """A host run between iterations: device arrays (learner, replay, key) and host ones."""
 
-    agent: dqn.DQNState
+    agent: Any
     buffer: Any
     key: jax.Array
     step: int
@@ -189,7 +209,7 @@ class HostState:
 
 
 class HostTrainer:
-    """A DQN run on Gymnasium envs; see the module docstring.
+    """A DQN or QT-Opt run on Gymnasium envs; see the module docstring.
 
     Args:
       agent_config, train_config: validated configs (``validate``).
@@ -204,7 +224,7 @@ class HostTrainer:
         are always reported in raw score. None: for Atari ids only.
     """
 
-    def __init__(self, agent_config: dqn.DQNConfig, train_config: jax_native.TrainConfig,
+    def __init__(self, agent_config, train_config: jax_native.TrainConfig,
                  env=None, train_envs=None, replay: str = "auto",
                  clip_rewards: bool | None = None):
         self.agent_config, self.train_config = agent_config, train_config
@@ -217,13 +237,14 @@ class HostTrainer:
         probe = self.factory()
         self.observation_shape = tuple(probe.observation_space.shape)
         self.observation_dtype = probe.observation_space.dtype
-        self.num_actions = int(probe.action_space.n)
+        self.action_space = probe.action_space
+        self.agent = build_agent(agent_config, probe.action_space, train_config.env)
         limit = getattr(probe.spec, "max_episode_steps", None) if probe.spec else None
         probe.close()
         if self.is_atari:
             limit = atari.MAX_EPISODE_FRAMES // atari.FRAME_SKIP
         self.eval_step_limit = limit or DEFAULT_EVAL_STEP_LIMIT
-        self.agent = dqn.DQN(agent_config, self.num_actions)
+        self.hp = hyperparams(agent_config)
         num_envs = train_config.num_envs
         self.collect_steps = max(1, agent_config.train_period // num_envs)
         self.iteration_steps = num_envs * self.collect_steps
@@ -231,15 +252,17 @@ class HostTrainer:
             1, self.iteration_steps // agent_config.train_period)
         self.replay = self._make_replay(replay)
         self._act = jax.jit(self._act_impl)
-        self._greedy = jax.jit(self.agent.greedy_actions)
+        self._greedy = jax.jit(self.agent.greedy)
         self._learn = jax.jit(self._learn_impl, donate_argnums=1, static_argnums=(5, 6))
-        self._heldout_q = jax.jit(self.agent.q_values)
         self.envs = None
         self.eval_envs = None
 
     def _make_replay(self, replay: str):
         c = self.agent_config
         if replay == "frames" or (replay == "auto" and self.is_atari):
+            if not isinstance(self.agent, dqn.DQN):
+                raise ConfigError("replay", replay, "frame replay stores discrete actions "
+                                  "(DQN); use \"uniform\"")
             return FrameReplay(self.observation_shape[0], c.batch_size, c.n_step)
         return UniformReplay(self.agent, self.train_config.num_envs)
 
@@ -303,7 +326,8 @@ class HostTrainer:
             self.eval_envs = gymnasium_vector.make_vector(self.factory, c.num_eval_episodes)
         self.autoreset_mode = gymnasium_vector.autoreset_mode(self.envs)
         if self.autoreset_mode == gymnasium_vector.AutoresetMode.NEXT_STEP and \
-                self.agent_config.n_step > 1 and isinstance(self.replay, UniformReplay):
+                getattr(self.agent_config, "n_step", 1) > 1 and \
+                isinstance(self.replay, UniformReplay):
             raise ConfigError("n_step", self.agent_config.n_step,
                               "must be 1 with a next-step-autoreset vector env (its reset "
                               "steps break the n-step layout); use same-step autoreset")
@@ -321,6 +345,18 @@ class HostTrainer:
             heldout_obs=jnp.asarray(self._collect_heldout(heldout_seed)),
             best_params=agent_state.params, best_eval_return=jnp.float32(-jnp.inf))
 
+    def random_actions(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """n actions drawn uniformly from the action space with a NumPy generator."""
+        space = self.action_space
+        if isinstance(space, gym.spaces.Discrete):
+            return rng.integers(0, space.n, n)
+        return rng.uniform(space.low, space.high, (n,) + space.shape).astype(space.dtype)
+
+    def greedy_actions(self, params, obs, key, hp=None) -> np.ndarray:
+        """The agent's greedy actions for a batch of observations, as the env takes them."""
+        actions, _ = self._greedy(params, jnp.asarray(obs), key, self.hp if hp is None else hp)
+        return np.asarray(actions)
+
     def _collect_heldout(self, seed):
         """Observations visited by a uniformly random policy (Mnih et al. 2013)."""
         rng = np.random.default_rng(seed)
@@ -329,7 +365,7 @@ class HostTrainer:
         visited = []
         while sum(len(o) for o in visited) < n:
             visited.append(obs)
-            obs, *_ = envs.step(rng.integers(0, self.num_actions, envs.num_envs))
+            obs, *_ = envs.step(self.random_actions(rng, envs.num_envs))
         return np.concatenate(visited)[:n]
 
     def _vector_step(self, state: HostState, hp) -> dict:
@@ -359,7 +395,8 @@ class HostTrainer:
                 state.lives is not None:
             terminal = terminal | ((lives < state.lives) & valid)
         learn_reward = np.clip(reward, -1.0, 1.0) if self.clip_rewards else reward
-        row = {"obs": state.obs, "action": actions.astype(np.int32),
+        row = {"obs": state.obs, "action": actions.astype(
+                   np.asarray(self.agent.example_action()).dtype),
                "reward": learn_reward.astype(np.float32), "terminated": terminal,
                "next_obs": final_obs, "action_prob": np.asarray(probs, np.float32),
                "last": done | terminal, "valid": valid, "first": state.first,
@@ -385,10 +422,11 @@ class HostTrainer:
             state.loss_sum = state.loss_sum + loss_sum
             state.loss_count += self.updates_per_iteration
 
-    def greedy_returns(self, params, seed: int) -> np.ndarray:
+    def greedy_returns(self, params, seed: int, hp=None) -> np.ndarray:
         """Raw undiscounted returns of ``num_eval_episodes`` greedy episodes (epsilon-greedy
         with ``eval_epsilon``), one per eval env, each to its end or ``eval_step_limit``
-        steps. Returns [episodes]."""
+        steps; ``seed`` seeds the envs, the epsilon draws and the agent's greedy key (the
+        CEM of QT-Opt). Returns [episodes]."""
         envs = self.eval_envs
         if envs is None:
             envs = self.eval_envs = gymnasium_vector.make_vector(
@@ -397,13 +435,15 @@ class HostTrainer:
         returns = np.zeros(envs.num_envs)
         done = np.zeros(envs.num_envs, bool)
         rng = np.random.default_rng(seed)
+        key = seeding.seed_keys(seed, 2)[0]
         epsilon = self.train_config.eval_epsilon
         for _ in range(self.eval_step_limit):
-            actions = np.asarray(self._greedy(params, obs))
+            key, greedy_key = jax.random.split(key)
+            actions = self.greedy_actions(params, obs, greedy_key, hp)
             if epsilon > 0:
                 explore = rng.random(envs.num_envs) < epsilon
-                actions = np.where(explore, rng.integers(0, self.num_actions, envs.num_envs),
-                                   actions)
+                explore = explore.reshape((-1,) + (1,) * (actions.ndim - 1))
+                actions = np.where(explore, self.random_actions(rng, envs.num_envs), actions)
             obs, reward, terminated, truncated, _ = envs.step(actions)
             returns += np.where(done, 0.0, reward)
             done |= terminated | truncated
@@ -425,11 +465,15 @@ class HostTrainer:
         finite = common.all_finite(loss_sum, state.agent.params)
         if evaluate:
             eval_seed = self._seeds()[1] + state.evaluations * self.train_config.num_eval_episodes
-            returns = jnp.asarray(self.greedy_returns(state.agent.params, eval_seed),
+            returns = jnp.asarray(self.greedy_returns(state.agent.params, eval_seed, hp),
                                   jnp.float32)
             state.evaluations += 1
+            # max-Q of the held-out states (QT-Opt: Q_1 at the CEM argmax, keyed by the
+            # evaluation's seed so the run's own key stream is left alone)
+            heldout_key = seeding.seed_keys(eval_seed, 2)[1]
+            _, heldout_q = self._greedy(state.agent.params, state.heldout_obs, heldout_key, hp)
             metrics = common.evaluation_metrics(
-                returns, jnp.max(self._heldout_q(state.agent.params, state.heldout_obs), axis=-1),
+                returns, heldout_q,
                 jnp.float32(state.finished_return_sum), jnp.float32(state.finished_count),
                 loss_sum, jnp.float32(state.loss_count))
             state.best_params, state.best_eval_return = common.keep_best(
@@ -452,7 +496,7 @@ class HostTrainer:
 
     def params_template(self):
         """Shapes of the stacked ([1, ...]) parameters of this run."""
-        hp = dqn.hyperparams(self.agent_config)
+        hp = self.hp
         example = jnp.zeros(self.observation_shape, self.observation_dtype)
         return jax.eval_shape(
             jax.vmap(lambda key: self.agent.init(key, example, hp).params),
@@ -482,7 +526,7 @@ def run(trainer: HostTrainer, on_chunk: Callable[[HostView, dict], None] | None 
     JAX-native ``run``. Returns (final HostView, list of chunk metrics)."""
     if runner is not None:
         raise ValueError("the host loop cannot continue from a saved runner")
-    hp = dqn.hyperparams(trainer.agent_config) if hp is None else hp
+    hp = trainer.hp if hp is None else hp
     state = trainer.init(hp)
     history = []
     for plan in trainer.chunk_plans(0):

@@ -9,7 +9,9 @@ cell a square of pixels.
 from __future__ import annotations
 
 import colorsys
+import os
 
+import gymnasium as gym
 import jax
 import numpy as np
 
@@ -23,15 +25,23 @@ def host_episode(trainer, params, seed: int, max_steps: int | None = None) -> tu
     """Frames [height, width, 3] uint8 and the raw return of one greedy episode
     (epsilon-greedy with the run's ``eval_epsilon``) of a ``qlearn.loops.host`` run."""
     c = trainer.train_config
+    # classic-control envs draw with pygame, which otherwise opens the sound card
+    os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
     env = gymnasium_vector.env_factory(trainer.source, c.repeat_action_probability,
                                        render_mode="rgb_array")()
     rng = np.random.default_rng(seed)
+    key = jax.random.PRNGKey(seed)
     obs, _ = env.reset(seed=seed)
-    frames, total = [env.render()], 0.0
+    try:
+        frames, total = [env.render()], 0.0
+    except gym.error.DependencyNotInstalled as error:
+        env.close()
+        raise ConfigError("video", c.env, f"rendering needs a package: {error}") from None
     for _ in range(max_steps or trainer.eval_step_limit):
-        action = int(trainer._greedy(params, obs[None])[0])
+        key, greedy_key = jax.random.split(key)
+        action = trainer.greedy_actions(params, obs[None], greedy_key)[0]
         if rng.random() < c.eval_epsilon:
-            action = int(rng.integers(0, trainer.num_actions))
+            action = trainer.random_actions(rng, 1)[0]
         obs, reward, terminated, truncated, _ = env.step(action)
         total += float(reward)
         frames.append(env.render())
