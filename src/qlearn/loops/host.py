@@ -239,6 +239,7 @@ class HostTrainer:
         self.observation_dtype = probe.observation_space.dtype
         self.action_space = probe.action_space
         self.agent = build_agent(agent_config, probe.action_space, train_config.env)
+        self.action_dtype = np.asarray(self.agent.example_action()).dtype  # as replay stores
         limit = getattr(probe.spec, "max_episode_steps", None) if probe.spec else None
         probe.close()
         if self.is_atari:
@@ -395,8 +396,7 @@ class HostTrainer:
                 state.lives is not None:
             terminal = terminal | ((lives < state.lives) & valid)
         learn_reward = np.clip(reward, -1.0, 1.0) if self.clip_rewards else reward
-        row = {"obs": state.obs, "action": actions.astype(
-                   np.asarray(self.agent.example_action()).dtype),
+        row = {"obs": state.obs, "action": actions.astype(self.action_dtype),
                "reward": learn_reward.astype(np.float32), "terminated": terminal,
                "next_obs": final_obs, "action_prob": np.asarray(probs, np.float32),
                "last": done | terminal, "valid": valid, "first": state.first,
