@@ -339,3 +339,17 @@ def test_actors_free_of_the_learner_run_past_several_chunks(local_ray):
     # The actor pulled parameters the learner published after its start.
     (actor,) = trainer.final_report["actors"]
     assert actor["params_version"] > 0 and actor["sent_steps"] >= final
+
+
+@pytest.mark.slow
+def test_two_actors_and_a_learner_learn_pendulum_with_qt_opt(local_ray):
+    # The same layout with QT-Opt's CEM targets, box actions: Gymnasium's Pendulum-v1 on
+    # the host loop. An untrained policy scores about -1200 to -1600 per episode; the host
+    # loop reaches >= -200 in 14k-22k steps (README). Budget 24k env steps over 2 actors.
+    from qlearn.agents.qt_opt import QTOptConfig
+
+    result = qlearn.train(QTOptConfig(), env="Pendulum-v1", distributed="apex", num_actors=2,
+                          total_steps=24_000, eval_period=4_000, num_eval_episodes=5)
+    curve = [(int(r["step"]), round(r["eval_return_mean"])) for r in result.metrics]
+    assert curve[0][1] < -700, curve  # it starts far from the goal ...
+    assert max(r for _, r in curve) >= -500, curve  # ... and learns to swing up

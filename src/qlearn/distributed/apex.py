@@ -33,8 +33,10 @@ Layout (one Ray process each)::
   host loop does, ``updates_per_call`` at a time (one jitted ``lax.scan``), with the next
   sample request in flight while it updates. Sampling across actors and shards is uniform
   over stored transitions (each batch slot picks a sub-buffer in proportion to its size).
-  The target network is updated when the counter crosses a multiple of
-  ``target_update_period``. Parameters are published (``ray.put``) every
+  The target network is updated when the learner's clock (learning_starts + updates x
+  train_period / num_gradient_steps, in env steps) crosses a multiple of
+  ``target_update_period`` (the host loop's cadence; the accepted count stands still
+  while actors wait on back-pressure). Parameters are published (``ray.put``) every
   ``publish_period`` updates.
 * Back-pressure, two bounds: (1) an actor has at most ``max_inflight_windows`` adds
   unacknowledged (it waits on the oldest before sending more), so replay memory and Ray's
@@ -140,7 +142,7 @@ def validate(apex: ApexConfig, agent_config, train_config) -> None:
              f"else actors and learner wait on each other")
     num_envs = train_config.num_envs
     capacity = sub_buffer_capacity(agent_config.buffer_size, apex.num_actors, num_envs)
-    need = max(agent_config.n_step * num_envs, num_envs * apex.window_steps)
+    need = max(getattr(agent_config, "n_step", 1) * num_envs, num_envs * apex.window_steps)
     _require(capacity >= need, "buffer_size", agent_config.buffer_size,
              f"gives each of the {apex.num_actors} actors {capacity} slots; needs at least "
              f"{need} (num_envs x max(n_step, window_steps)) per actor")
@@ -457,7 +459,6 @@ class ApexState:
     best_params: Any
     best_eval_return: jax.Array
     updates: int = 0
-    target_step: int = 0  # counter at the last target update
     published: int = 0
     finished_return_sum: float = 0.0
     finished_count: int = 0
@@ -488,6 +489,7 @@ class ApexTrainer:
             dataclasses.replace(agent_config, buffer_size=agent_config.batch_size),
             train_config, env, replay="uniform")
         self.agent = self.local.agent
+        self.hp = self.local.hp  # the agent's traced hyperparameters (host.run reads them)
         self.observation_shape = self.local.observation_shape
         self.window_env_steps = apex.window_steps * train_config.num_envs
         self.iteration_steps = self.window_env_steps
@@ -634,7 +636,7 @@ class ApexTrainer:
         c, lag = self.agent_config, self.apex.max_lag_steps
         if lag == 0:
             return [math.inf] * len(self.shards)
-        covered = c.learning_starts + state.updates * c.train_period / c.num_gradient_steps
+        covered = self._covered(state.updates)
         return [(covered + lag) * len(ids) / self.apex.num_actors for ids in self.shard_actors]
 
     def _request(self, state: ApexState):
@@ -668,14 +670,23 @@ class ApexTrainer:
         stacked = jax.tree_util.tree_map(lambda *x: np.stack(x), *[b for b, _ in replies])
         state.key, choose_key = jax.random.split(state.key)
         state.agent, loss_sum = self._learn(state.agent, hp, stacked, sizes, choose_key)
+        covered_before = self._covered(state.updates)
         state.updates += m
         state.loss_sum = state.loss_sum + loss_sum
         state.loss_count += m
+        # The target update fires by the learner's clock (the env steps its updates stand
+        # for), not the accepted count: while actors wait on back-pressure the count stands
+        # still but the learner goes on, as the host loop's updates and steps go together.
         period = self.agent_config.target_update_period
-        if state.step // period > state.target_step // period:
+        if self._covered(state.updates) // period > covered_before // period:
             state.agent = self._update_target(state.agent, hp)
-            state.target_step = state.step
         self._publish(state)
+
+    def _covered(self, updates: int) -> int:
+        """The env steps ``updates`` gradient steps stand for at the config's ratio:
+        learning_starts + updates x train_period / num_gradient_steps."""
+        c = self.agent_config
+        return c.learning_starts + updates * c.train_period // c.num_gradient_steps
 
     def _learn_impl(self, agent_state, hp, stacked, sizes, key):
         """``updates_per_call`` gradient steps (a scan) on batches [S, M, B, ...]."""
