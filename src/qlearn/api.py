@@ -30,7 +30,7 @@ from qlearn.experiment import checkpoint, plots
 from qlearn.experiment.clock import process_seconds
 from qlearn.experiment.progress import ProgressBar
 from qlearn.experiment.run_folder import (RunWriter, config_dict, read_config, read_metrics,
-                                          rows_from_metrics)
+                                          rows_from_metrics, write_atomic)
 from qlearn import presets
 from qlearn.envs import registry
 from qlearn.loops import collect as collection
@@ -209,13 +209,57 @@ def resume(run_dir: str | Path, progress: bool = False, tensorboard: bool = True
                              f"environment states are not saved); start a new run")
     path = latest_checkpoint(run_dir)
     trainer = jax_native.Trainer(agent_config, train_config)
-    runner, header = checkpoint.load(path, _runner_template(trainer))
-    expected = config_dict(algo_name(agent_config), agent_config, train_config)
-    if header.get("kind") != "run" or _comparable(header.get("config")) != _comparable(expected):
-        raise RunFolderError(f"{path}: checkpoint was written for another configuration; "
-                             f"refusing to resume {run_dir} from it")
+    runner, header = _load_runner(trainer, path, f"refusing to resume {run_dir} from it")
     return _train(trainer, run_dir, progress, tensorboard, on_chunk, runner=runner,
                   rows=header["rows"], wall_offset=header["wall_s"])
+
+
+def _load_runner(trainer: jax_native.Trainer, path, refusal: str, data: bytes | None = None):
+    """(runner, header) of the full checkpoint ``path`` (or its bytes ``data``), refused
+    with a RunFolderError when written for another configuration than ``trainer``'s."""
+    runner, header = checkpoint.load(path, _runner_template(trainer), data)
+    expected = config_dict(algo_name(trainer.agent_config), trainer.agent_config,
+                           trainer.train_config)
+    if header.get("kind") != "run" or _comparable(header.get("config")) != _comparable(expected):
+        raise RunFolderError(f"{path}: checkpoint was written for another configuration; "
+                             f"{refusal}")
+    return runner, header
+
+
+def run_trial(agent_config, train_config, checkpoint_data: bytes | None,
+              emit: Callable[[tuple], None], handle_signals: bool = True) -> TrainResult:
+    """Train one configuration (all its seeds vmapped) without writing anything: what a
+    run folder would get is handed to ``emit`` as events, in order, so that whoever
+    called (the sweep's driver, perhaps on another machine) writes the folder.
+
+    Events: ``("start", rows)`` once, the metrics rows already done (those of the
+    checkpoint resumed from; metrics.csv is rewritten to them); ``("rows", rows)`` after
+    every evaluation; ``("checkpoint", step, data)`` every ``checkpoint_period`` env steps
+    and at the end, ``data`` being the bytes of the file ``checkpoints/step_<N>.ckpt``.
+
+    Args:
+      agent_config, train_config: validated configs (``make_configs``).
+      checkpoint_data: the bytes of a full checkpoint of this configuration to continue
+        from exactly (JAX-native loop), or None to start afresh. A host-loop run
+        cannot resume and always starts afresh.
+      emit: called with each event.
+      handle_signals: turn SIGINT/SIGTERM into a checkpoint and TrainingInterrupted (main
+        thread only); off in a Ray worker, which Ray itself stops.
+    Returns:
+      TrainResult with ``run_dir`` None.
+    """
+    trainer = select.make_trainer(agent_config, train_config)
+    runner, rows, wall = None, [], 0.0
+    if checkpoint_data is not None and not select.is_host(trainer):
+        runner, header = _load_runner(trainer, "checkpoint", "refusing to resume from it",
+                                      checkpoint_data)
+        rows, wall = header["rows"], header["wall_s"]
+    emit(("start", list(rows)))
+    sink = None if select.is_host(trainer) else \
+        (lambda step, data: emit(("checkpoint", step, data)))
+    return _train(trainer, None, False, False, lambda new: emit(("rows", new)), runner=runner,
+                  rows=rows, wall_offset=wall, checkpoint_sink=sink,
+                  handle_signals=handle_signals)
 
 
 def compare(grid: dict[str, list], config: DQNConfig | None = None, *,
@@ -331,6 +375,18 @@ class _StopRequest:
         return False
 
 
+class _NoStopRequest:
+    """No signal handling: a stop is never requested."""
+
+    signum = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
 def _check_finite(metrics: dict, step: int, last_checkpoint) -> None:
     """Raise TrainingDiverged naming the first non-finite quantity of any seed."""
     checks = [("the loss or the parameters", ~metrics["finite"])]
@@ -342,15 +398,20 @@ def _check_finite(metrics: dict, step: int, last_checkpoint) -> None:
 
 
 def _train(trainer: jax_native.Trainer, out, progress, tensorboard, on_chunk, runner=None,
-           rows=None, wall_offset=0.0) -> TrainResult:
-    """The host side of a run: metrics, checkpoints, signals, progress; see ``train``."""
+           rows=None, wall_offset=0.0, checkpoint_sink=None,
+           handle_signals=True) -> TrainResult:
+    """The host side of a run: metrics, checkpoints, signals, progress; see ``train``.
+
+    ``checkpoint_sink(step, data)``: also given every full checkpoint's file bytes (with
+    or without a run folder). ``handle_signals``: install the SIGINT/SIGTERM handlers.
+    """
     agent_config, train_config = trainer.agent_config, trainer.train_config
     config = config_dict(algo_name(agent_config), agent_config, train_config)
     out = Path(out) if out is not None else None
     writer = RunWriter(out, config, tensorboard, rows) if out is not None else None
     rows = list(rows or [])
     bar = ProgressBar(train_config.total_steps) if progress else None
-    stop = _StopRequest()
+    stop = _StopRequest() if handle_signals else _NoStopRequest()
     saved = {"step": 0 if runner is None else int(jax.device_get(runner.step)[0]),
              "path": None}
 
@@ -369,9 +430,15 @@ def _train(trainer: jax_native.Trainer, out, progress, tensorboard, on_chunk, ru
         _check_finite(metrics, step, saved["path"])
         period = train_config.checkpoint_period
         due = step // period > saved["step"] // period or step >= train_config.total_steps
-        if out is not None and (due or stop.signum is not None):
-            saved["path"] = _save_run_checkpoint(out, runner, config, step, rows, wall,
-                                                 train_config.keep_checkpoints)
+        if (out is not None or checkpoint_sink is not None) and (due or stop.signum is not None):
+            header = {"kind": "run", "config": config, "step": step, "rows": rows,
+                      "wall_s": wall}
+            data = checkpoint.dumps(runner, header)
+            if out is not None:
+                saved["path"] = write_run_checkpoint(out, step, data,
+                                                     train_config.keep_checkpoints)
+            if checkpoint_sink is not None:
+                checkpoint_sink(step, data)
             saved["step"] = step
         if stop.signum is not None:
             raise TrainingInterrupted(stop.signum, step, saved["path"] if out else None)
@@ -385,22 +452,28 @@ def _train(trainer: jax_native.Trainer, out, progress, tensorboard, on_chunk, ru
     params, best_params = jax.device_get((runner.agent.params, runner.best_params))
     result = TrainResult(agent_config, train_config, rows, params, best_params, out)
     if out is not None:
-        header = {"kind": "params", "config": config}
-        checkpoint.save(out / CHECKPOINTS["final"], params, header)
-        checkpoint.save(out / CHECKPOINTS["best"], best_params, header)
-        plots.learning_curves({train_config.env: rows}, out / "learning_curve.png",
-                              title=f"{_TITLES[config['algo']]} on {train_config.env}"
-                              + (" (offline)" if train_config.offline else ""))
+        write_final(out, result)
     return result
 
 
-def _save_run_checkpoint(out: Path, runner, config: dict, step: int, rows: list[dict],
-                         wall: float, keep: int) -> Path:
-    """Write checkpoints/step_<step>.ckpt (atomically) and delete all but the newest ``keep``."""
-    folder = out / "checkpoints"
+def write_final(out: Path, result: TrainResult) -> None:
+    """The end of a run folder: final and best parameters and the learning curve."""
+    agent_config, train_config = result.agent_config, result.train_config
+    config = config_dict(algo_name(agent_config), agent_config, train_config)
+    header = {"kind": "params", "config": config}
+    checkpoint.save(out / CHECKPOINTS["final"], result.params, header)
+    checkpoint.save(out / CHECKPOINTS["best"], result.best_params, header)
+    plots.learning_curves({train_config.env: result.metrics}, out / "learning_curve.png",
+                          title=f"{_TITLES[config['algo']]} on {train_config.env}"
+                          + (" (offline)" if train_config.offline else ""))
+
+
+def write_run_checkpoint(out: Path, step: int, data: bytes, keep: int) -> Path:
+    """Write the checkpoint file bytes ``data`` as checkpoints/step_<step>.ckpt
+    (atomically) and delete all but the newest ``keep``."""
+    folder = Path(out) / "checkpoints"
     path = folder / f"step_{step:012d}.ckpt"
-    header = {"kind": "run", "config": config, "step": step, "rows": rows, "wall_s": wall}
-    checkpoint.save(path, runner, header)
+    write_atomic(path, data)
     for old in sorted(folder.glob("step_*.ckpt"))[:-keep]:
         old.unlink()
     return path
@@ -564,3 +637,180 @@ def _run_behaviour(run_dir: Path, env_id, env, env_params, key):
                  "epsilon": float(agent.exploration_parameter(hp, step)),
                  "description": "the run's exploration policy at the end of its training"}
     return (lambda k, o: agent.act(state, hp, k, o, step)), behaviour
+
+
+@dataclass
+class SweepResult:
+    """What a sweep returns.
+
+    Attributes:
+      table: one dict per finished configuration (IQM and interval over seeds of the
+        final return and the area under the curve, the searched values, the folder).
+      runs: trial label -> its metrics rows.
+      failed: trial label -> why it failed (divergence, or the backend's error).
+      out: the sweep folder.
+    """
+
+    table: list[dict]
+    runs: dict[str, list[dict]]
+    failed: dict[str, str]
+    out: Path
+
+
+class _TrialFolder:
+    """A trial's run folder, written by the driver from the trial's events
+    (``run_trial``) and final result."""
+
+    def __init__(self, run_dir: Path, agent_config, train_config, tensorboard: bool):
+        self.run_dir = run_dir
+        self.config = config_dict(algo_name(agent_config), agent_config, train_config)
+        self.keep = train_config.keep_checkpoints
+        self.tensorboard = tensorboard
+        self.writer = None
+        self.step = 0
+
+    def apply(self, event: tuple) -> None:
+        kind = event[0]
+        if kind == "start":  # (again, after a retry: the rows of its checkpoint)
+            self.close()
+            self.writer = RunWriter(self.run_dir, self.config, self.tensorboard, event[1])
+            self.step = int(event[1][-1]["step"]) if event[1] else 0
+        elif kind == "rows":
+            self.writer.append(event[1])
+            self.step = int(event[1][-1]["step"])
+        elif kind == "checkpoint":
+            write_run_checkpoint(self.run_dir, event[1], event[2], self.keep)
+
+    def finish(self, result: TrainResult) -> None:
+        self.close()
+        write_final(self.run_dir, dataclasses.replace(result, run_dir=self.run_dir))
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
+
+
+def _run_local(jobs, on_event, on_done) -> None:
+    """The local executor of a sweep: each trial in this process, one after another."""
+    for name, agent_config, train_config, data in jobs:
+        try:
+            outcome = run_trial(agent_config, train_config, data,
+                                lambda event, name=name: on_event(name, event))
+        except TrainingDiverged as error:
+            outcome = str(error)
+        on_done(name, outcome)
+
+
+def sweep(spec, out: str | Path, *, backend: str = "local", ray_address: str | None = None,
+          num_cpus_per_trial: float | None = None, num_gpus_per_trial: float | None = None,
+          max_retries: int | None = None, progress: bool = False, tensorboard: bool = True,
+          _crash_once=()) -> SweepResult:
+    """A grid or random search over config values x seeds, in one folder.
+
+    Each trial is one configuration with all its seeds vmapped in one program, in its own
+    run folder ``out/runs/<NNN-name>/``; ``out`` gets sweep.json, table.csv, table.md,
+    learning_curves.png and return_and_q.png (``qlearn.experiment.sweep``). Every
+    trial's configuration is validated before anything is trained or written. Running
+    the same sweep into the same folder again skips the finished trials and resumes
+    interrupted ones from their newest checkpoint.
+
+    Args:
+      spec: a spec file (YAML or JSON), or spec data (a dict), or a parsed ``Spec``.
+      out: the sweep folder.
+      backend: "local" (the trials one after another in this process) or "ray" (each a
+        Ray task; ``pip install 'qlearn[ray]'``). Either way only this process writes.
+      ray_address: a Ray cluster to use (default $RAY_ADDRESS, else a local instance).
+      num_cpus_per_trial, num_gpus_per_trial, max_retries: override the spec's
+        (Ray only).
+      progress: show a progress bar of the env steps of all trials.
+      tensorboard: write TensorBoard files into the trial folders.
+    Returns:
+      SweepResult.
+    Raises:
+      ConfigError (SpecError): a bad spec, trial configuration, backend or folder.
+      TrainingInterrupted: SIGINT/SIGTERM on the local backend (checkpoint written).
+    """
+    from qlearn.experiment import sweep as sweeps
+
+    if backend not in ("local", "ray"):
+        raise ConfigError("backend", backend, "allowed: local, ray")
+    if backend == "ray":
+        from qlearn.experiment import ray_backend
+
+        ray_backend.require()
+    if isinstance(spec, dict):
+        spec = sweeps.parse_spec(spec)
+    elif not isinstance(spec, sweeps.Spec):
+        spec = sweeps.load_spec(spec)
+    for name, value in (("num_cpus_per_trial", num_cpus_per_trial),
+                        ("num_gpus_per_trial", num_gpus_per_trial)):
+        if value is not None and (not isinstance(value, (int, float)) or value < 0):
+            raise ConfigError(name, value, "must be a number >= 0")
+    if max_retries is not None and (not isinstance(max_retries, int) or max_retries < 0):
+        raise ConfigError("max_retries", max_retries, "must be an integer >= 0")
+    trials = sweeps.expand(spec)
+    configs = {}
+    for trial in trials:
+        try:
+            configs[trial.label] = make_configs(config_class(spec.algo)(),
+                                                **sweeps.options(spec, trial))
+        except ConfigError as error:
+            section = "space" if error.field in trial.overrides else "base"
+            field = error.field if error.field in ("env", "num_seeds") else \
+                f"{section}.{error.field}"
+            raise sweeps.SpecError(spec.source, field, error.value, error.allowed) from None
+    out = Path(out)
+    sweeps.check_folder(out, spec, trials)
+    write_atomic(out / "sweep.json",
+                 json.dumps(sweeps.record(spec, trials), indent=2).encode())
+
+    runs, failed, folders, jobs, steps = {}, {}, {}, [], {}
+    labels = {t.folder: t.label for t in trials}
+    for trial in trials:
+        agent_config, train_config = configs[trial.label]
+        run_dir = out / "runs" / trial.folder
+        steps[trial.folder] = 0
+        if (run_dir / CHECKPOINTS["final"]).exists() and (run_dir / CHECKPOINTS["best"]).exists():
+            runs[trial.label] = read_metrics(run_dir)
+            steps[trial.folder] = train_config.total_steps
+            continue
+        found = sorted((run_dir / "checkpoints").glob("step_*.ckpt"))
+        data = found[-1].read_bytes() if found else None
+        folders[trial.folder] = _TrialFolder(run_dir, agent_config, train_config, tensorboard)
+        jobs.append((trial.folder, agent_config, train_config, data))
+    total = sum(configs[t.label][1].total_steps for t in trials)
+    bar = ProgressBar(total, value_label="last eval") if progress and jobs else None
+
+    def on_event(name, event):
+        folders[name].apply(event)
+        if bar is not None and event[0] in ("start", "rows") and event[1]:
+            steps[name] = folders[name].step
+            rows = event[1]
+            last = [r["eval_return_mean"] for r in rows if r["step"] == rows[-1]["step"]]
+            bar.update(min(sum(steps.values()), total), float(np.nanmean(last)))
+
+    def on_done(name, outcome):
+        if isinstance(outcome, str):
+            failed[labels[name]] = outcome
+            folders[name].close()
+            return
+        folders[name].finish(outcome)
+        runs[labels[name]] = outcome.metrics
+
+    try:
+        with bar or contextlib.nullcontext():
+            if backend == "ray":
+                ray_backend.run(
+                    jobs, run_trial, on_event, on_done, address=ray_address,
+                    num_cpus=spec.num_cpus if num_cpus_per_trial is None else num_cpus_per_trial,
+                    num_gpus=spec.num_gpus if num_gpus_per_trial is None else num_gpus_per_trial,
+                    max_retries=spec.max_retries if max_retries is None else max_retries,
+                    crash_once=_crash_once)
+            else:
+                _run_local(jobs, on_event, on_done)
+    finally:
+        for folder in folders.values():
+            folder.close()
+    table = sweeps.write_results(out, spec, trials, runs)[0] if runs else []
+    return SweepResult(table, runs, failed, out)

@@ -23,21 +23,29 @@ from qlearn.experiment.run_folder import write_atomic
 MAGIC = b"QLEARN-CHECKPOINT 1\n"
 
 
-def save(path: Path, tree, header: dict | None = None) -> int:
-    """Serialise ``tree`` (arrays on host or device) with ``header``; returns bytes written."""
+def dumps(tree, header: dict | None = None) -> bytes:
+    """The bytes of a checkpoint file of ``tree`` (arrays on host or device) and ``header``."""
     state = serialization.to_state_dict(jax.device_get(tree))
     payload = serialization.msgpack_serialize(
         {"header": json.dumps(header or {}), "state": state})
-    data = MAGIC + hashlib.sha256(payload).hexdigest().encode() + b"\n" + payload
+    return MAGIC + hashlib.sha256(payload).hexdigest().encode() + b"\n" + payload
+
+
+def save(path: Path, tree, header: dict | None = None) -> int:
+    """Serialise ``tree`` (arrays on host or device) with ``header``; returns bytes written."""
+    data = dumps(tree, header)
     write_atomic(Path(path), data)
     return len(data)
 
 
-def _read_payload(path: Path) -> dict:
-    try:
-        data = Path(path).read_bytes()
-    except FileNotFoundError:
-        raise RunFolderError(f"{path}: checkpoint not found") from None
+def _read_payload(path: Path, data: bytes | None = None) -> dict:
+    """The parsed payload of the checkpoint file ``path`` (or of its bytes ``data``, with
+    ``path`` naming it in errors)."""
+    if data is None:
+        try:
+            data = Path(path).read_bytes()
+        except FileNotFoundError:
+            raise RunFolderError(f"{path}: checkpoint not found") from None
     if not data.startswith(MAGIC):
         raise RunFolderError(f"{path}: not a qlearn checkpoint of format 1 (bad header)")
     rest = data[len(MAGIC):]
@@ -56,16 +64,17 @@ def read_header(path: Path) -> dict:
     return json.loads(_read_payload(path)["header"])
 
 
-def load(path: Path, template):
+def load(path: Path, template, data: bytes | None = None):
     """Restore (tree, header) with the structure of ``template``.
 
     ``template`` may hold arrays or ``jax.ShapeDtypeStruct`` leaves; every leaf's path,
-    shape and dtype must match the file.
+    shape and dtype must match the file. ``data``: the file's bytes, already read (``path``
+    then only names it in errors).
 
     Raises:
       RunFolderError: missing, corrupt, or not matching the template.
     """
-    payload = _read_payload(path)
+    payload = _read_payload(path, data)
     state = payload["state"]
     expected = traverse_util.flatten_dict(serialization.to_state_dict(template), sep="/")
     found = traverse_util.flatten_dict(state, sep="/") if isinstance(state, dict) else {}

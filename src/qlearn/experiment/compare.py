@@ -32,12 +32,17 @@ def per_seed(rows: list[dict], column: str, how: str) -> np.ndarray:
     return np.nanmean(values, axis=1)
 
 
-def summarise(runs: dict[str, list[dict]]) -> list[dict]:
-    """The table: one dict per configuration with IQM and interval of every summary."""
+def _chosen(summaries) -> tuple:
+    return SUMMARY if summaries is None else tuple(s for s in SUMMARY if s[0] in summaries)
+
+
+def summarise(runs: dict[str, list[dict]], summaries=None) -> list[dict]:
+    """The table: one dict per configuration with IQM and interval of every summary
+    (or of those named in ``summaries``, e.g. ("final_return", "auc_return"))."""
     table = []
     for label, rows in runs.items():
         entry = {"configuration": label, "seeds": len({r["seed"] for r in rows})}
-        for name, column, how in SUMMARY:
+        for name, column, how in _chosen(summaries):
             values = per_seed(rows, column, how)
             values = values[~np.isnan(values)]
             low, high = bootstrap_interval(values)
@@ -47,17 +52,18 @@ def summarise(runs: dict[str, list[dict]]) -> list[dict]:
     return table
 
 
-def write_table(table: list[dict], folder: Path) -> str:
-    """Write table.csv and table.md into ``folder``; returns the Markdown text."""
+def write_table(table: list[dict], folder: Path, summaries=None) -> str:
+    """Write table.csv and table.md into ``folder`` (the columns of ``summaries``, default
+    all); returns the Markdown text."""
     with open(folder / "table.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, list(table[0]))
         writer.writeheader()
         writer.writerows(table)
-    header = ["configuration", "seeds"] + [name for name, _, _ in SUMMARY]
+    header = ["configuration", "seeds"] + [name for name, _, _ in _chosen(summaries)]
     lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
     for entry in table:
         cells = [entry["configuration"], str(entry["seeds"])]
-        for name, _, _ in SUMMARY:
+        for name, _, _ in _chosen(summaries):
             m, lo, hi = (entry[f"{name}_{k}"] for k in ("iqm", "low", "high"))
             cells.append("n/a" if math.isnan(m) else f"{m:.3g} [{lo:.3g}, {hi:.3g}]")
         lines.append("| " + " | ".join(cells) + " |")

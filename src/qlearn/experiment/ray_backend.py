@@ -1,0 +1,151 @@
+"""The Ray executor of a sweep: each trial a Ray task; the only module that imports ray.
+
+Ray is an optional extra (``pip install 'qlearn[ray]'``). Without it, ``require()`` is a
+one-line ConfigError naming ``--backend``.
+
+How a trial runs (``run``):
+- Each trial is one ``ray.remote`` task with the trial's ``num_cpus`` / ``num_gpus``,
+  ``max_retries`` (a killed or lost worker) and ``retry_exceptions`` (an exception in
+  the trial, divergence excepted: it is deterministic and comes back as a result).
+- Run folders are written by the driver only. A task writes no file: everything a run
+  folder gets (the metrics rows after every evaluation, the bytes of every full
+  checkpoint) goes, in order, to a small relay actor (``_Relay``, no CPU reserved),
+  which the driver drains about twice a second into the trial folders. The task
+  returns the final result (rows, final and best parameters).
+- The relay also keeps each trial's newest checkpoint in memory. A retried task asks it
+  first, and resumes from that checkpoint exactly (same results as a run never
+  interrupted), else from the checkpoint the driver found on disk (a re-run of an
+  interrupted sweep), else from the start. The relay lives as long as the sweep's
+  driver; on a cluster it holds one checkpoint per running trial in memory.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+from typing import Callable
+
+from qlearn.errors import ConfigError, TrainingDiverged
+
+INSTALL = "needs Ray; install it with pip install 'qlearn[ray]'"
+
+
+def require():
+    """The ray module; a ConfigError for --backend when it is not installed."""
+    try:
+        import ray
+    except ImportError:
+        raise ConfigError("backend", "ray", INSTALL) from None
+    return ray
+
+
+def _trial_task(trial_fn, name, agent_config, train_config, checkpoint_data, relay):
+    """One trial on a Ray worker (see the module docstring)."""
+    import ray
+
+    newest = ray.get(relay.latest.remote(name))
+    crash = ray.get(relay.take_crash.remote(name))
+
+    def emit(event):
+        ray.get(relay.put.remote(name, event))
+        if crash and event[0] == "checkpoint":
+            os._exit(1)  # test hook: this worker dies once, after its first checkpoint
+
+    try:
+        return trial_fn(agent_config, train_config,
+                        newest if newest is not None else checkpoint_data, emit,
+                        handle_signals=False)
+    except TrainingDiverged as error:  # deterministic: returned as its message, not retried
+        return str(error)
+
+
+class _RelayState:
+    """Events from the tasks to the driver, and each trial's newest checkpoint."""
+
+    def __init__(self, crash_once=()):
+        self.events = []
+        self.newest = {}
+        self.crash = set(crash_once)
+
+    def put(self, name, event):
+        self.events.append((name, event))
+        if event[0] == "checkpoint":
+            self.newest[name] = event[2]
+
+    def latest(self, name):
+        return self.newest.get(name)
+
+    def take_crash(self, name):
+        if name in self.crash:
+            self.crash.discard(name)
+            return True
+        return False
+
+    def drain(self):
+        events, self.events = self.events, []
+        return events
+
+
+def run(jobs, trial_fn: Callable, on_event: Callable, on_done: Callable, *,
+        address: str | None = None, num_cpus: float = 1.0, num_gpus: float = 0.0,
+        max_retries: int = 3, crash_once=(), poll_s: float = 0.5) -> None:
+    """Run every job as a Ray task; events and results come back to the caller.
+
+    Args:
+      jobs: (name, agent_config, train_config, checkpoint_data) per trial.
+      trial_fn: ``api.run_trial`` (importable on the workers).
+      on_event(name, event): called on the driver with each trial event, in order.
+      on_done(name, outcome): called on the driver with each trial's TrainResult, or a
+        line saying why it failed (divergence, or Ray's error after the retries).
+      address: a Ray cluster's address; None: RAY_ADDRESS if set, else a new local
+        instance (an already initialised Ray is used as it is).
+      num_cpus, num_gpus: resources of each trial's task.
+      max_retries: retries of a trial whose worker died or that raised.
+      crash_once: names of trials whose worker exits once after its first checkpoint
+        (a test of the retry path).
+    """
+    ray = require()
+    started = False
+    if not ray.is_initialized():
+        address = address or os.environ.get("RAY_ADDRESS") or None
+        if address:
+            ray.init(address=address)
+        else:
+            ray.init(include_dashboard=False)
+        started = True
+    try:
+        relay = ray.remote(num_cpus=0)(_RelayState).remote(list(crash_once))
+        task = ray.remote(_trial_task).options(
+            num_cpus=num_cpus, num_gpus=num_gpus, max_retries=max_retries,
+            retry_exceptions=True)
+        refs = {task.remote(trial_fn, name, agent_config, train_config, data, relay): name
+                for name, agent_config, train_config, data in jobs}
+        pending = list(refs)
+        try:
+            while pending:
+                done, pending = ray.wait(pending, num_returns=1, timeout=poll_s)
+                for name, event in ray.get(relay.drain.remote()):
+                    on_event(name, event)
+                for ref in done:
+                    try:
+                        outcome = ray.get(ref)
+                    except ray.exceptions.RayError as error:
+                        lines = str(error).strip().splitlines()
+                        outcome = f"{type(error).__name__} after {max_retries} retries: " \
+                                  f"{lines[-1] if lines else ''}"
+                    on_done(refs[ref], outcome)
+        except BaseException:
+            for ref in pending:
+                ray.cancel(ref, force=True)
+            # what the cancelled tasks had sent is still written
+            time.sleep(0.1)
+            with contextlib.suppress(Exception):
+                for name, event in ray.get(relay.drain.remote()):
+                    on_event(name, event)
+            raise
+        finally:
+            ray.kill(relay)
+    finally:
+        if started:
+            ray.shutdown()
