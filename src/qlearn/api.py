@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import json
 import os
 import signal
@@ -232,8 +233,9 @@ def run_trial(agent_config, train_config, checkpoint_data: bytes | None,
     run folder would get is handed to ``emit`` as events, in order, so that whoever
     called (the sweep's driver, perhaps on another machine) writes the folder.
 
-    Events: ``("start", rows)`` once, the metrics rows already done (those of the
-    checkpoint resumed from; metrics.csv is rewritten to them); ``("rows", rows)`` after
+    Events: ``("start", rows, step)`` once: the env step it starts from and the metrics
+    rows already done (those of the checkpoint resumed from; metrics.csv is rewritten to
+    them); ``("rows", rows)`` after
     every evaluation; ``("checkpoint", step, data)`` every ``checkpoint_period`` env steps
     and at the end, ``data`` being the bytes of the file ``checkpoints/step_<N>.ckpt``.
 
@@ -249,12 +251,12 @@ def run_trial(agent_config, train_config, checkpoint_data: bytes | None,
       TrainResult with ``run_dir`` None.
     """
     trainer = select.make_trainer(agent_config, train_config)
-    runner, rows, wall = None, [], 0.0
+    runner, rows, wall, step = None, [], 0.0, 0
     if checkpoint_data is not None and not select.is_host(trainer):
         runner, header = _load_runner(trainer, "checkpoint", "refusing to resume from it",
                                       checkpoint_data)
-        rows, wall = header["rows"], header["wall_s"]
-    emit(("start", list(rows)))
+        rows, wall, step = header["rows"], header["wall_s"], header["step"]
+    emit(("start", list(rows), step))
     sink = None if select.is_host(trainer) else \
         (lambda step, data: emit(("checkpoint", step, data)))
     return _train(trainer, None, False, False, lambda new: emit(("rows", new)), runner=runner,
@@ -649,12 +651,17 @@ class SweepResult:
       runs: trial label -> its metrics rows.
       failed: trial label -> why it failed (divergence, or the backend's error).
       out: the sweep folder.
+      starts: trial label -> the env step of each start of the trial in this call (0:
+        from scratch; a resumed trial starts at its checkpoint's step; two or more
+        entries: a failed or killed worker's trial was retried). Skipped finished
+        trials are absent.
     """
 
     table: list[dict]
     runs: dict[str, list[dict]]
     failed: dict[str, str]
     out: Path
+    starts: dict[str, list[int]] = dataclasses.field(default_factory=dict)
 
 
 class _TrialFolder:
@@ -674,7 +681,7 @@ class _TrialFolder:
         if kind == "start":  # (again, after a retry: the rows of its checkpoint)
             self.close()
             self.writer = RunWriter(self.run_dir, self.config, self.tensorboard, event[1])
-            self.step = int(event[1][-1]["step"]) if event[1] else 0
+            self.step = int(event[2])
         elif kind == "rows":
             self.writer.append(event[1])
             self.step = int(event[1][-1]["step"])
@@ -689,6 +696,13 @@ class _TrialFolder:
         if self.writer is not None:
             self.writer.close()
             self.writer = None
+
+
+def _worker_setup():
+    """What a Ray worker runs before a trial: the driver's JAX compilation cache folder,
+    if it uses one (a path of the worker's machine; harmless where it does not exist)."""
+    path = jax.config.jax_compilation_cache_dir
+    return functools.partial(enable_compilation_cache, path) if path else None
 
 
 def _run_local(jobs, on_event, on_done) -> None:
@@ -765,7 +779,7 @@ def sweep(spec, out: str | Path, *, backend: str = "local", ray_address: str | N
     write_atomic(out / "sweep.json",
                  json.dumps(sweeps.record(spec, trials), indent=2).encode())
 
-    runs, failed, folders, jobs, steps = {}, {}, {}, [], {}
+    runs, failed, folders, jobs, steps, starts = {}, {}, {}, [], {}, {}
     labels = {t.folder: t.label for t in trials}
     for trial in trials:
         agent_config, train_config = configs[trial.label]
@@ -784,6 +798,8 @@ def sweep(spec, out: str | Path, *, backend: str = "local", ray_address: str | N
 
     def on_event(name, event):
         folders[name].apply(event)
+        if event[0] == "start":
+            starts.setdefault(labels[name], []).append(folders[name].step)
         if bar is not None and event[0] in ("start", "rows") and event[1]:
             steps[name] = folders[name].step
             rows = event[1]
@@ -806,11 +822,11 @@ def sweep(spec, out: str | Path, *, backend: str = "local", ray_address: str | N
                     num_cpus=spec.num_cpus if num_cpus_per_trial is None else num_cpus_per_trial,
                     num_gpus=spec.num_gpus if num_gpus_per_trial is None else num_gpus_per_trial,
                     max_retries=spec.max_retries if max_retries is None else max_retries,
-                    crash_once=_crash_once)
+                    crash_once=_crash_once, setup=_worker_setup())
             else:
                 _run_local(jobs, on_event, on_done)
     finally:
         for folder in folders.values():
             folder.close()
     table = sweeps.write_results(out, spec, trials, runs)[0] if runs else []
-    return SweepResult(table, runs, failed, out)
+    return SweepResult(table, runs, failed, out, starts)

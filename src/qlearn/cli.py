@@ -1,4 +1,4 @@
-"""The ``qlearn`` command: train, collect, compare, demo, evaluate, plot (and, from
+"""The ``qlearn`` command: train, collect, compare, sweep, demo, evaluate, plot (and, from
 ``qlearn.cli_tabular``, tabular and gridworld).
 
 ``qlearn train --algo dqn|qt_opt``: every field of the chosen agent config (DQNConfig,
@@ -170,6 +170,33 @@ def build_parser(algo: str = "dqn") -> argparse.ArgumentParser:
                          help="folder (default: runs/compare-TIMESTAMP)")
     compare.add_argument("--no-progress", action="store_true")
 
+    sweep = sub.add_parser(
+        "sweep", help="a grid or random search from a spec file, locally or on Ray",
+        description="Train every trial of SPEC (YAML or JSON; see examples/sweep_cartpole.yaml "
+                    "and qlearn.experiment.sweep), each a vmapped batch of seeds, and write "
+                    "one folder: table.csv, table.md, figures and runs/<trial>/. Running the "
+                    "same spec into the same folder again skips finished trials and resumes "
+                    "interrupted ones.")
+    sweep.add_argument("spec", type=Path, metavar="SPEC")
+    sweep.add_argument("--backend", choices=("local", "ray"), default="local",
+                       help="local: trials one after another in this process; ray: each "
+                            "trial a Ray task (pip install 'qlearn[ray]') (default: local)")
+    sweep.add_argument("--out", type=Path, default=None,
+                       help="sweep folder (default: runs/sweep-<SPEC name>)")
+    sweep.add_argument("--ray-address", default=None, metavar="ADDR",
+                       help="Ray cluster to use, e.g. ray://head:10001 or auto (default: "
+                            "$RAY_ADDRESS, else a local Ray instance)")
+    sweep.add_argument("--num-cpus-per-trial", dest="num_cpus_per_trial", type=float,
+                       default=None, metavar="N", help="Ray: CPUs per trial (default: the "
+                       "spec's resources.num_cpus, else 1)")
+    sweep.add_argument("--num-gpus-per-trial", dest="num_gpus_per_trial", type=float,
+                       default=None, metavar="N", help="Ray: GPUs per trial (default: the "
+                       "spec's resources.num_gpus, else 0)")
+    sweep.add_argument("--max-retries", dest="max_retries", type=int, default=None,
+                       metavar="N", help="Ray: retries of a failed or killed trial (default: "
+                       "the spec's max_retries, else 3)")
+    sweep.add_argument("--no-progress", action="store_true")
+
     demo = sub.add_parser("demo", help="reproducible experiments")
     demo.add_argument("name", choices=("overestimation",))
     demo.add_argument("--seeds", type=int, default=10)
@@ -293,6 +320,31 @@ def _run_compare(api, grid, config, env, seeds, out, progress, options) -> int:
     return 0
 
 
+def _cmd_sweep(args) -> int:
+    from qlearn import api
+
+    if args.ray_address is not None and args.backend != "ray":
+        raise ConfigError("ray_address", args.ray_address, "needs --backend ray")
+    out = args.out or Path("runs") / f"sweep-{args.spec.stem}"
+    api.enable_compilation_cache()
+    try:
+        result = api.sweep(args.spec, out, backend=args.backend, ray_address=args.ray_address,
+                           num_cpus_per_trial=args.num_cpus_per_trial,
+                           num_gpus_per_trial=args.num_gpus_per_trial,
+                           max_retries=args.max_retries, progress=not args.no_progress)
+    except TrainingInterrupted as stopped:
+        print(f"qlearn: interrupted at step {stopped.step}; the sweep in {out} is incomplete; "
+              f"continue it with the same command", file=sys.stderr)
+        return 128 + stopped.signum
+    if result.table:
+        print((out / "table.md").read_text())
+    for label, why in result.failed.items():
+        print(f"qlearn: trial {label} failed: {why}", file=sys.stderr)
+    print(f"{len(result.runs)} of {len(result.runs) + len(result.failed)} trials done; "
+          f"table, figures and runs in {out}")
+    return 1 if result.failed else 0
+
+
 # Maximisation bias (Sutton & Barto, Example 6.7) with DQN against Double DQN.
 _OVERESTIMATION_DEMO = dict(
     config=dict(learning_starts=500, buffer_size=5_000, epsilon_decay_steps=5_000,
@@ -362,6 +414,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     args = build_parser(algo).parse_args(argv)
     commands = {"train": _cmd_train, "collect": _cmd_collect, "compare": _cmd_compare,
+                "sweep": _cmd_sweep,
                 "demo": _cmd_demo, "evaluate": _cmd_evaluate, "plot": _cmd_plot}
     from qlearn.cli_tabular import HANDLERS
 

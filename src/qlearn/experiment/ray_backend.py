@@ -40,9 +40,12 @@ def require():
     return ray
 
 
-def _trial_task(trial_fn, name, agent_config, train_config, checkpoint_data, relay):
+def _trial_task(trial_fn, name, agent_config, train_config, checkpoint_data, relay, setup):
     """One trial on a Ray worker (see the module docstring)."""
     import ray
+
+    if setup is not None:
+        setup()
 
     newest = ray.get(relay.latest.remote(name))
     crash = ray.get(relay.take_crash.remote(name))
@@ -89,7 +92,8 @@ class _RelayState:
 
 def run(jobs, trial_fn: Callable, on_event: Callable, on_done: Callable, *,
         address: str | None = None, num_cpus: float = 1.0, num_gpus: float = 0.0,
-        max_retries: int = 3, crash_once=(), poll_s: float = 0.5) -> None:
+        max_retries: int = 3, crash_once=(), setup: Callable | None = None,
+        poll_s: float = 0.5) -> None:
     """Run every job as a Ray task; events and results come back to the caller.
 
     Args:
@@ -102,6 +106,8 @@ def run(jobs, trial_fn: Callable, on_event: Callable, on_done: Callable, *,
         instance (an already initialised Ray is used as it is).
       num_cpus, num_gpus: resources of each trial's task.
       max_retries: retries of a trial whose worker died or that raised.
+      setup: called on the worker before each trial (e.g. to use the driver's JAX
+        compilation cache folder, on a local instance or a shared file system).
       crash_once: names of trials whose worker exits once after its first checkpoint
         (a test of the retry path).
     """
@@ -119,7 +125,8 @@ def run(jobs, trial_fn: Callable, on_event: Callable, on_done: Callable, *,
         task = ray.remote(_trial_task).options(
             num_cpus=num_cpus, num_gpus=num_gpus, max_retries=max_retries,
             retry_exceptions=True)
-        refs = {task.remote(trial_fn, name, agent_config, train_config, data, relay): name
+        refs = {task.remote(trial_fn, name, agent_config, train_config, data, relay, setup):
+                name
                 for name, agent_config, train_config, data in jobs}
         pending = list(refs)
         try:
