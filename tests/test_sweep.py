@@ -6,6 +6,7 @@ import json
 import math
 import shutil
 import sys
+import warnings
 
 import numpy as np
 import pytest
@@ -170,7 +171,9 @@ def local_sweep(tmp_path_factory):
 @pytest.fixture(scope="module")
 def ray_instance():
     ray = pytest.importorskip("ray")
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    with warnings.catch_warnings():  # Ray's fork+exec beside JAX's threads is safe
+        warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     yield ray
     ray.shutdown()
 
@@ -246,7 +249,9 @@ def test_rerun_skips_finished_trials_and_resumes_interrupted_ones(local_sweep, t
     for path in kept[1:]:
         path.unlink()
     shutil.rmtree(out / "runs" / trials[2].folder)
-    result = api.sweep(SPEC, out, tensorboard=False)
+    # resources and retries do not change results: a re-run may change them
+    result = api.sweep({**SPEC, "resources": {"num_cpus": 2}, "max_retries": 1}, out,
+                       tensorboard=False)
     first_step = int(local_sweep.runs[trials[1].label][0]["step"])
     assert result.starts == {trials[1].label: [first_step], trials[2].label: [0]}
     assert (finished / "metrics.csv").stat().st_mtime_ns == before

@@ -3,9 +3,9 @@
 __version__ = "0.1.0"
 
 from qlearn.agents.dqn import DQNConfig  # noqa: E402
-from qlearn.api import TrainResult, evaluate, load, resume, train  # noqa: E402
+from qlearn.api import SweepResult, TrainResult, evaluate, load, resume, sweep, train  # noqa: E402
 from qlearn.errors import ConfigError  # noqa: E402
 from qlearn.loops.jax_native import TrainConfig, make_train  # noqa: E402
 
-__all__ = ["ConfigError", "DQNConfig", "TrainConfig", "TrainResult", "evaluate", "load",
-           "make_train", "resume", "train"]
+__all__ = ["ConfigError", "DQNConfig", "SweepResult", "TrainConfig", "TrainResult", "evaluate",
+           "load", "make_train", "resume", "sweep", "train"]

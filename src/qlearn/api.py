@@ -235,9 +235,9 @@ def run_trial(agent_config, train_config, checkpoint_data: bytes | None,
 
     Events: ``("start", rows, step)`` once: the env step it starts from and the metrics
     rows already done (those of the checkpoint resumed from; metrics.csv is rewritten to
-    them); ``("rows", rows)`` after
-    every evaluation; ``("checkpoint", step, data)`` every ``checkpoint_period`` env steps
-    and at the end, ``data`` being the bytes of the file ``checkpoints/step_<N>.ckpt``.
+    them); ``("rows", rows)`` after every evaluation; ``("checkpoint", step, data)``
+    every ``checkpoint_period`` env steps and at the end, ``data`` being the bytes of the
+    file ``checkpoints/step_<N>.ckpt``.
 
     Args:
       agent_config, train_config: validated configs (``make_configs``).

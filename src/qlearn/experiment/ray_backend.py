@@ -24,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import os
 import time
+import warnings
 from typing import Callable
 
 from qlearn.errors import ConfigError, TrainingDiverged
@@ -63,31 +64,37 @@ def _trial_task(trial_fn, name, agent_config, train_config, checkpoint_data, rel
         return str(error)
 
 
-class _RelayState:
-    """Events from the tasks to the driver, and each trial's newest checkpoint."""
+def _relay_class():
+    """The relay actor's class, made here so that Ray ships it by value: its worker then
+    imports nothing of qlearn (no JAX), which saves seconds of CPU per sweep."""
 
-    def __init__(self, crash_once=()):
-        self.events = []
-        self.newest = {}
-        self.crash = set(crash_once)
+    class _RelayState:
+        """Events from the tasks to the driver, and each trial's newest checkpoint."""
 
-    def put(self, name, event):
-        self.events.append((name, event))
-        if event[0] == "checkpoint":
-            self.newest[name] = event[2]
+        def __init__(self, crash_once=()):
+            self.events = []
+            self.newest = {}
+            self.crash = set(crash_once)
 
-    def latest(self, name):
-        return self.newest.get(name)
+        def put(self, name, event):
+            self.events.append((name, event))
+            if event[0] == "checkpoint":
+                self.newest[name] = event[2]
 
-    def take_crash(self, name):
-        if name in self.crash:
-            self.crash.discard(name)
-            return True
-        return False
+        def latest(self, name):
+            return self.newest.get(name)
 
-    def drain(self):
-        events, self.events = self.events, []
-        return events
+        def take_crash(self, name):
+            if name in self.crash:
+                self.crash.discard(name)
+                return True
+            return False
+
+        def drain(self):
+            events, self.events = self.events, []
+            return events
+
+    return _RelayState
 
 
 def run(jobs, trial_fn: Callable, on_event: Callable, on_done: Callable, *,
@@ -115,13 +122,16 @@ def run(jobs, trial_fn: Callable, on_event: Callable, on_done: Callable, *,
     started = False
     if not ray.is_initialized():
         address = address or os.environ.get("RAY_ADDRESS") or None
-        if address:
-            ray.init(address=address)
-        else:
-            ray.init(include_dashboard=False)
+        with warnings.catch_warnings():
+            # Ray starts its processes with fork+exec, which is safe beside JAX's threads
+            warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
+            if address:
+                ray.init(address=address)
+            else:
+                ray.init(include_dashboard=False)
         started = True
     try:
-        relay = ray.remote(num_cpus=0)(_RelayState).remote(list(crash_once))
+        relay = ray.remote(num_cpus=0)(_relay_class()).remote(list(crash_once))
         task = ray.remote(_trial_task).options(
             num_cpus=num_cpus, num_gpus=num_gpus, max_retries=max_retries,
             retry_exceptions=True)

@@ -368,9 +368,22 @@ def record(spec: Spec, trials: list[Trial]) -> dict:
         for t in trials]}))
 
 
+# Keys of a spec that do not change any trial's results: a re-run may change them.
+_SCHEDULING = ("num_cpus", "num_gpus", "max_retries", "name")
+
+
+def _results_part(data: dict) -> dict:
+    spec = data.get("spec") if isinstance(data, dict) else None
+    if not isinstance(spec, dict):
+        return {}
+    return {"spec": {k: v for k, v in spec.items() if k not in _SCHEDULING},
+            "trials": data.get("trials")}
+
+
 def check_folder(out: Path, spec: Spec, trials: list[Trial]) -> bool:
     """Whether ``out`` already holds this sweep (True: a re-run continues it). SpecError
-    when it holds another sweep or something else."""
+    when it holds another sweep (other trials, or other values of anything but the
+    resources, max_retries and name) or something else."""
     path = Path(out) / "sweep.json"
     if not path.exists():
         if Path(out).exists() and any(Path(out).iterdir()):
@@ -381,7 +394,7 @@ def check_folder(out: Path, spec: Spec, trials: list[Trial]) -> bool:
         found = json.loads(path.read_text())
     except json.JSONDecodeError:
         raise SpecError(spec.source, "out", str(out), "has a corrupt sweep.json") from None
-    if found != record(spec, trials):
+    if _results_part(found) != _results_part(record(spec, trials)):
         raise SpecError(spec.source, "out", str(out), "holds another sweep (its sweep.json "
                         "differs from this spec); choose another folder")
     return True
