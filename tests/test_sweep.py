@@ -5,6 +5,7 @@ and the one-line error when Ray is not installed."""
 import json
 import math
 import shutil
+import socket
 import sys
 import warnings
 
@@ -147,6 +148,24 @@ def test_without_ray_the_ray_backend_is_a_one_line_install_hint(tmp_path, capsys
     assert lines == ["qlearn: error: --backend='ray': needs Ray; install it with "
                      "pip install 'qlearn[ray]'"]
     assert not out.exists()
+
+
+def test_unreachable_ray_address_is_one_line_and_writes_nothing(tmp_path, capsys):
+    pytest.importorskip("ray")
+    with socket.socket() as free:  # a port nothing listens on
+        free.bind(("127.0.0.1", 0))
+        port = free.getsockname()[1]
+    path = tmp_path / "spec.json"
+    path.write_text(json.dumps(SPEC))
+    out = tmp_path / "sweep"
+    assert main(["sweep", str(path), "--backend", "ray", "--ray-address",
+                 f"127.0.0.1:{port}", "--out", str(out)]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(
+        f"qlearn: error: --ray-address='127.0.0.1:{port}': no Ray cluster answers there")
+    assert not out.exists()
+    assert main(["sweep", str(path), "--ray-address", "auto", "--out", str(out)]) == 2
+    assert "--ray-address='auto': needs --backend ray" in capsys.readouterr().err
 
 
 def _per_seed(rows):

@@ -753,6 +753,7 @@ def sweep(spec, out: str | Path, *, backend: str = "local", ray_address: str | N
         from qlearn.experiment import ray_backend
 
         ray_backend.require()
+        ray_backend.check_address(ray_address or os.environ.get("RAY_ADDRESS"))
     if isinstance(spec, dict):
         spec = sweeps.parse_spec(spec)
     elif not isinstance(spec, sweeps.Spec):
@@ -816,7 +817,7 @@ def sweep(spec, out: str | Path, *, backend: str = "local", ray_address: str | N
 
     try:
         with bar or contextlib.nullcontext():
-            if backend == "ray":
+            if backend == "ray" and jobs:
                 ray_backend.run(
                     jobs, run_trial, on_event, on_done, address=ray_address,
                     num_cpus=spec.num_cpus if num_cpus_per_trial is None else num_cpus_per_trial,

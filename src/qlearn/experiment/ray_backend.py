@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import socket
 import time
 import warnings
 from typing import Callable
@@ -39,6 +40,23 @@ def require():
     except ImportError:
         raise ConfigError("backend", "ray", INSTALL) from None
     return ray
+
+
+def check_address(address: str | None) -> None:
+    """A ConfigError for --ray-address when nothing listens at a HOST:PORT (or
+    ray://HOST:PORT) address, within 5 s; Ray itself would wait minutes. "auto",
+    "local" and None are left to Ray."""
+    if not address or address in ("auto", "local"):
+        return
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        raise ConfigError("ray_address", address, "must be HOST:PORT, ray://HOST:PORT, "
+                          "auto or local")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=5).close()
+    except OSError as error:
+        raise ConfigError("ray_address", address, f"no Ray cluster answers there "
+                          f"({error.strerror or error})") from None
 
 
 def _trial_task(trial_fn, name, agent_config, train_config, checkpoint_data, relay, setup):
@@ -126,7 +144,13 @@ def run(jobs, trial_fn: Callable, on_event: Callable, on_done: Callable, *,
             # Ray starts its processes with fork+exec, which is safe beside JAX's threads
             warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
             if address:
-                ray.init(address=address)
+                try:
+                    ray.init(address=address)
+                except (ConnectionError, RuntimeError, ValueError) as error:
+                    lines = str(error).strip().splitlines()
+                    raise ConfigError("ray_address", address, "cannot connect to a Ray "
+                                      f"cluster there ({lines[0] if lines else error})") \
+                        from None
             else:
                 ray.init(include_dashboard=False)
         started = True
