@@ -43,6 +43,16 @@ def test_grid_is_the_cartesian_product_in_order():
         "hidden_sizes": (64, 64), "env": "CartPole-v1", "num_seeds": 1}
 
 
+def test_the_example_spec_is_valid_and_has_four_trials():
+    from pathlib import Path
+
+    spec = sweeps.load_spec(Path(__file__).parents[1] / "examples" / "sweep_cartpole.yaml")
+    trials = sweeps.expand(spec)
+    assert len(trials) == 4 and spec.seeds == 2 and spec.env == "CartPole-v1"
+    for trial in trials:
+        api.make_configs(None, **sweeps.options(spec, trial))  # raises if invalid
+
+
 def test_yaml_numbers_are_read_as_their_fields_types(tmp_path):
     path = tmp_path / "s.yaml"
     path.write_text("space:\n  learning_rate: [1e-3, 2]\n  num_envs: [8]\n")
@@ -252,6 +262,18 @@ def test_killed_ray_worker_is_retried_from_its_last_checkpoint(local_sweep, ray_
     assert (local_sweep.out / "runs" / trial.folder / "checkpoints" / "final.msgpack"
             ).read_bytes() == (result.out / "runs" / trial.folder / "checkpoints" /
                                "final.msgpack").read_bytes()
+
+
+def test_cli_sweep_prints_the_table_and_exits_0(local_sweep, tmp_path, capsys):
+    path = tmp_path / "spec.json"
+    path.write_text(json.dumps({**SPEC, "space": {"learning_rate": [1e-2], "gamma": [0.99]}}))
+    out = tmp_path / "sweep"
+    assert main(["sweep", str(path), "--out", str(out), "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    assert "| learning_rate=0.01, gamma=0.99 | 2 |" in printed
+    assert "1 of 1 trials done" in printed
+    _same_rows(local_sweep.runs["learning_rate=0.01, gamma=0.99"],
+               read_metrics(out / "runs" / "000-learning_rate=0.01-gamma=0.99"))
 
 
 def test_rerun_skips_finished_trials_and_resumes_interrupted_ones(local_sweep, tmp_path):
