@@ -204,13 +204,14 @@ def test_missing_ray_is_a_one_line_config_error(monkeypatch):
                                 "pip install 'qlearn[ray]'")
 
 
-def test_only_the_apex_module_imports_ray():
+def test_only_the_ray_runtime_module_imports_ray():
     src = Path(qlearn.__file__).parent
     importers = [str(p.relative_to(src)) for p in src.rglob("*.py")
                  if any(line.strip().startswith(("import ray", "from ray"))
                         for line in p.read_text().splitlines())]
-    assert importers == ["distributed/apex.py"]
-    code = ("import sys, qlearn, qlearn.api, qlearn.cli, qlearn.distributed.apex; "
+    assert importers == ["distributed/ray_runtime.py"]
+    code = ("import sys, qlearn, qlearn.api, qlearn.cli, qlearn.distributed.apex, "
+            "qlearn.distributed.ray_sweep; "
             "qlearn.cli.build_parser(); assert 'ray' not in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True)
 

@@ -788,10 +788,10 @@ def sweep(spec, out: str | Path, *, backend: str = "local", ray_address: str | N
     if backend not in ("local", "ray"):
         raise ConfigError("backend", backend, "allowed: local, ray")
     if backend == "ray":
-        from qlearn.experiment import ray_backend
+        from qlearn.distributed import ray_runtime, ray_sweep
 
-        ray_backend.require()
-        ray_backend.check_address(ray_address or os.environ.get("RAY_ADDRESS"))
+        ray_sweep.require()
+        ray_runtime.check_address(ray_runtime.address_or_env(ray_address))
     if isinstance(spec, dict):
         spec = sweeps.parse_spec(spec)
     elif not isinstance(spec, sweeps.Spec):
@@ -856,7 +856,7 @@ def sweep(spec, out: str | Path, *, backend: str = "local", ray_address: str | N
     try:
         with bar or contextlib.nullcontext():
             if backend == "ray" and jobs:
-                ray_backend.run(
+                ray_sweep.run(
                     jobs, run_trial, on_event, on_done, address=ray_address,
                     num_cpus=spec.num_cpus if num_cpus_per_trial is None else num_cpus_per_trial,
                     num_gpus=spec.num_gpus if num_gpus_per_trial is None else num_gpus_per_trial,

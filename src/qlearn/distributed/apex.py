@@ -49,7 +49,8 @@ Layout (one Ray process each)::
   envs, own seed from (seed, actor id, incarnation)) and resumes sending. Replay shards
   and the driver are not restarted.
 
-Counts are env steps. Ray is imported only by this module and only when a run starts.
+Counts are env steps. Ray comes from ``qlearn.distributed.ray_runtime``, only when a run
+starts.
 """
 
 from __future__ import annotations
@@ -66,6 +67,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from qlearn.agents.registry import hyperparams as agent_hyperparams
+from qlearn.distributed import ray_runtime
 from qlearn.errors import ConfigError
 from qlearn.loops import common, host
 from qlearn.replay import uniform
@@ -92,7 +94,7 @@ class ApexConfig:
       publish_period: learner updates between parameter publications (>= 1).
       num_replay_shards: replay actors (1 <= S <= num_actors); actor i uses shard i % S.
       max_actor_restarts: times Ray restarts a dead actor (>= 0).
-      ray_address: Ray cluster to join; "" starts a local instance.
+      ray_address: Ray cluster to join; "": $RAY_ADDRESS if set, else a local instance.
     """
 
     num_actors: int = 2
@@ -175,12 +177,9 @@ def actor_hyperparams(hp: dict, epsilon: float) -> dict:
 
 
 def _ray():
-    try:
-        import ray
-    except ImportError:
-        raise ConfigError("distributed", "apex",
-                          "needs Ray; install it with pip install 'qlearn[ray]'") from None
-    return ray
+    """The ray module (``qlearn.distributed.ray_runtime``); a one-line ConfigError naming
+    ``distributed`` when it is not installed."""
+    return ray_runtime.require("distributed", "apex")
 
 
 _JAX_CACHE_OPTIONS = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
@@ -515,12 +514,9 @@ class ApexTrainer:
         ray = _ray()
         apex, c = self.apex, self.train_config
         local = self.local.init(hp)
-        if not ray.is_initialized():
-            if apex.ray_address:
-                ray.init(address=apex.ray_address, include_dashboard=False)
-            else:
-                ray.init(num_cpus=apex.num_actors + apex.num_replay_shards,
-                         include_dashboard=False, log_to_driver=False)
+        if ray_runtime.connect("distributed", "apex", apex.ray_address,
+                               num_cpus=apex.num_actors + apex.num_replay_shards,
+                               log_to_driver=False):
             self._ray_started = True
         capacity = sub_buffer_capacity(self.agent_config.buffer_size, apex.num_actors,
                                        c.num_envs)
@@ -633,7 +629,7 @@ class ApexTrainer:
 
     def _allowed(self, state: ApexState) -> list[float]:
         """Each shard's bound on its accepted env steps (its share of the actors)."""
-        c, lag = self.agent_config, self.apex.max_lag_steps
+        lag = self.apex.max_lag_steps
         if lag == 0:
             return [math.inf] * len(self.shards)
         covered = self._covered(state.updates)
@@ -762,4 +758,5 @@ def make_trainer(agent_config, train_config, apex: ApexConfig, env=None) -> Apex
     validate(apex, agent_config, train_config)
     host.validate(agent_config, train_config, env)
     _ray()
+    ray_runtime.check_address(ray_runtime.address_or_env(apex.ray_address))
     return ApexTrainer(agent_config, train_config, apex, env)

@@ -1,7 +1,7 @@
-"""The Ray executor of a sweep: each trial a Ray task; the only module that imports ray.
+"""The Ray executor of a sweep (``qlearn sweep --backend ray``): each trial a Ray task.
 
-Ray is an optional extra (``pip install 'qlearn[ray]'``). Without it, ``require()`` is a
-one-line ConfigError naming ``--backend``.
+Ray comes from ``qlearn.distributed.ray_runtime`` (an optional extra); without it the
+sweep stops in one line naming ``--backend``.
 
 How a trial runs (``run``):
 - Each trial is one ``ray.remote`` task with the trial's ``num_cpus`` / ``num_gpus``,
@@ -23,45 +23,21 @@ from __future__ import annotations
 
 import contextlib
 import os
-import socket
 import time
-import warnings
 from typing import Callable
 
-from qlearn.errors import ConfigError, TrainingDiverged
-
-INSTALL = "needs Ray; install it with pip install 'qlearn[ray]'"
+from qlearn.distributed import ray_runtime
+from qlearn.errors import TrainingDiverged
 
 
 def require():
     """The ray module; a ConfigError for --backend when it is not installed."""
-    try:
-        import ray
-    except ImportError:
-        raise ConfigError("backend", "ray", INSTALL) from None
-    return ray
-
-
-def check_address(address: str | None) -> None:
-    """A ConfigError for --ray-address when nothing listens at a HOST:PORT (or
-    ray://HOST:PORT) address, within 5 s; Ray itself would wait minutes. "auto",
-    "local" and None are left to Ray."""
-    if not address or address in ("auto", "local"):
-        return
-    host, _, port = address.removeprefix("ray://").rpartition(":")
-    if not host or not port.isdigit():
-        raise ConfigError("ray_address", address, "must be HOST:PORT, ray://HOST:PORT, "
-                          "auto or local")
-    try:
-        socket.create_connection((host.strip("[]"), int(port)), timeout=5).close()
-    except OSError as error:
-        raise ConfigError("ray_address", address, f"no Ray cluster answers there "
-                          f"({error.strerror or error})") from None
+    return ray_runtime.require("backend", "ray")
 
 
 def _trial_task(trial_fn, name, agent_config, train_config, checkpoint_data, relay, setup):
     """One trial on a Ray worker (see the module docstring)."""
-    import ray
+    ray = require()
 
     if setup is not None:
         setup()
@@ -137,23 +113,7 @@ def run(jobs, trial_fn: Callable, on_event: Callable, on_done: Callable, *,
         (a test of the retry path).
     """
     ray = require()
-    started = False
-    if not ray.is_initialized():
-        address = address or os.environ.get("RAY_ADDRESS") or None
-        with warnings.catch_warnings():
-            # Ray starts its processes with fork+exec, which is safe beside JAX's threads
-            warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
-            if address:
-                try:
-                    ray.init(address=address)
-                except (ConnectionError, RuntimeError, ValueError) as error:
-                    lines = str(error).strip().splitlines()
-                    raise ConfigError("ray_address", address, "cannot connect to a Ray "
-                                      f"cluster there ({lines[0] if lines else error})") \
-                        from None
-            else:
-                ray.init(include_dashboard=False)
-        started = True
+    started = ray_runtime.connect("backend", "ray", address)
     try:
         relay = ray.remote(num_cpus=0)(_relay_class()).remote(list(crash_once))
         task = ray.remote(_trial_task).options(
