@@ -5,6 +5,7 @@ resumes sending, and nothing is counted twice."""
 
 import csv
 import json
+import socket
 import subprocess
 import sys
 import time
@@ -202,6 +203,24 @@ def test_missing_ray_is_a_one_line_config_error(monkeypatch):
         apex._ray()
     assert str(error.value) == ("distributed='apex': needs Ray; install it with "
                                 "pip install 'qlearn[ray]'")
+
+
+def test_unreachable_ray_address_is_one_line_and_writes_nothing(tmp_path, capsys,
+                                                                 monkeypatch):
+    pytest.importorskip("ray")
+    with socket.socket() as free:  # a port nothing listens on
+        free.bind(("127.0.0.1", 0))
+        port = free.getsockname()[1]
+    out = tmp_path / "run"
+    assert main(["train", "--distributed", "apex", "--ray-address", f"127.0.0.1:{port}",
+                 "--out", str(out)]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(
+        f"qlearn: error: --ray-address='127.0.0.1:{port}': no Ray cluster answers there")
+    monkeypatch.setenv("RAY_ADDRESS", f"127.0.0.1:{port}")  # Ray's variable is read too
+    assert main(["train", "--distributed", "apex", "--out", str(out)]) == 2
+    assert "no Ray cluster answers there" in capsys.readouterr().err
+    assert not out.exists()
 
 
 def test_only_the_ray_runtime_module_imports_ray():
