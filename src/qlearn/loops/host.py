@@ -5,11 +5,11 @@ The environments (``gymnasium.vector`` envs, or Atari with DQN's preprocessing) 
 Python; everything else is compiled: batched acting is one jitted call per vector step,
 and at the end of each collection window one jitted call adds the window to replay, runs
 its gradient steps (a ``lax.scan`` beyond ``MAX_UNROLLED_UPDATES`` of them, else traced in
-sequence, see ``_learn_impl``) and updates the target network when due. Same
-agents (``qlearn.agents.dqn``, ``qlearn.agents.qt_opt``, through the agent interface
-of ``qlearn.loops.jax_native.Trainer``), same chunk plan, metrics and best-parameter bookkeeping
-(``qlearn.loops.common``) as the JAX-native loop, and the same callback contract for the
-API's run folder.
+sequence, see ``_learn_impl``) and updates the target network when due. Same agents
+(``qlearn.agents.dqn``, ``qlearn.agents.qt_opt``, through the agent interface of
+``qlearn.loops.jax_native.Trainer``), same chunk plan, metrics and best-parameter
+bookkeeping (``qlearn.loops.common``) as the JAX-native loop, and the same callback
+contract for the API's run folder.
 
 Episode ends. Gymnasium 1.x vector envs reset a finished sub-env either in the same step
 (``AutoresetMode.SAME_STEP``: the returned observation is the reset one and the final one
