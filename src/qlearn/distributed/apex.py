@@ -59,6 +59,7 @@ import collections
 import dataclasses
 import math
 import time
+import uuid
 from dataclasses import dataclass
 from typing import Any
 
@@ -366,13 +367,16 @@ class Actor:
     """One Ape-X actor: a ``host.HostTrainer`` on its own vector env, acting with a local
     copy of the parameters and its own epsilon; see the module docstring.
 
-    Runs as a Ray actor (needs a shard handle); ``run`` loops until the shard says stop.
+    Runs as a Ray actor (``shard``: the replay shard's handle or Ray actor name); ``run``
+    loops until the shard says stop.
     """
 
     def __init__(self, actor_id: int, agent_config, train_config, env, epsilon: float,
                  apex: ApexConfig, shard, jax_options: dict | None = None):
         _apply_jax_options(jax_options)
         ray = _ray()
+        if isinstance(shard, str):  # the shard's actor name (see ApexTrainer.init)
+            shard = ray.get_actor(shard)
         self.actor_id, self.apex, self.shard = actor_id, apex, shard
         self.incarnation = ray.get(shard.register.remote(actor_id))
         seed = int(np.random.SeedSequence([train_config.seed, actor_id, self.incarnation])
@@ -524,10 +528,16 @@ class ApexTrainer:
         self.shard_of = [i % apex.num_replay_shards for i in range(apex.num_actors)]
         self.shard_actors = [[i for i in range(apex.num_actors) if self.shard_of[i] == j]
                              for j in range(apex.num_replay_shards)]
-        self.shards = [shard_cls.remote(ids, self.agent, c.num_envs, capacity,
-                                        np.asarray(local.obs[0]), float(hp["gamma"]),
-                                        _jax_cache_options())
-                       for ids in self.shard_actors]
+        # Named, so that actors are given a name, not a handle: Ray cannot promise to
+        # restart an actor whose constructor arguments live in its object store, which
+        # an actor handle does (ray-project/ray#53727).
+        run_id = uuid.uuid4().hex[:12]
+        self.shard_names = [f"qlearn-apex-{run_id}-shard-{j}"
+                            for j in range(apex.num_replay_shards)]
+        self.shards = [shard_cls.options(name=name).remote(
+            ids, self.agent, c.num_envs, capacity, np.asarray(local.obs[0]),
+            float(hp["gamma"]), _jax_cache_options())
+            for name, ids in zip(self.shard_names, self.shard_actors)]
         state = ApexState(agent=local.agent, key=local.key, step=0,
                           heldout_obs=local.heldout_obs, best_params=local.agent.params,
                           best_eval_return=local.best_eval_return,
@@ -536,7 +546,7 @@ class ApexTrainer:
         actor_cls = ray.remote(num_cpus=1, max_restarts=apex.max_actor_restarts,
                                max_task_retries=-1)(Actor)
         self.actors = [actor_cls.remote(i, self.agent_config, c, self.source, self.epsilons[i],
-                                        apex, self.shards[self.shard_of[i]],
+                                        apex, self.shard_names[self.shard_of[i]],
                                         _jax_cache_options())
                        for i in range(apex.num_actors)]
         self.run_refs = [actor.run.remote() for actor in self.actors]
