@@ -499,10 +499,6 @@ class ApexTrainer:
         self.epsilons = actor_epsilons(apex.num_actors, apex.apex_epsilon, apex.apex_alpha)
         self._learn = jax.jit(self._learn_impl)
         self._update_target = jax.jit(self.agent.update_target)
-        # The greedy action's value on the held-out states, through the agent interface
-        # (DQN: max_a Q; QT-Opt: Q at the CEM action).
-        self._heldout_value = jax.jit(lambda params, obs, key, hp:
-                                      self.agent.greedy(params, obs, key, hp)[1])
         self.actors, self.shards, self.run_refs = [], [], []
         self._ray_started = False
         self.final_report = None  # after stop(): the shards' and actors' reports
@@ -592,35 +588,10 @@ class ApexTrainer:
         if planned_end >= self.train_config.total_steps:  # the run's last chunk
             self.stop()
         self.learner_updates = state.updates
-        loss_sum = jnp.asarray(state.loss_sum, jnp.float32)
-        finite = common.all_finite(loss_sum, state.agent.params)
-        if evaluate:
-            eval_seed = (self.local._seeds()[1]
-                         + state.evaluations * self.train_config.num_eval_episodes)
-            returns = jnp.asarray(self.local.greedy_returns(state.agent.params, eval_seed),
-                                  jnp.float32)
-            state.evaluations += 1
-            state.key, value_key = jax.random.split(state.key)
-            metrics = common.evaluation_metrics(
-                returns, self._heldout_value(state.agent.params, state.heldout_obs, value_key,
-                                             hp),
-                jnp.float32(state.finished_return_sum), jnp.float32(state.finished_count),
-                loss_sum, jnp.float32(state.loss_count))
-            state.best_params, state.best_eval_return = common.keep_best(
-                state.agent.params, state.best_params, state.best_eval_return, returns)
-            state.finished_return_sum, state.finished_count = 0.0, 0
-            state.loss_sum, state.loss_count = 0.0, 0
-        else:
-            metrics = common.skipped_metrics()
-        metrics.update(step=jnp.int32(state.step), evaluated=jnp.bool_(evaluate),
-                       finite=finite, epsilon=jnp.float32(self.epsilons[0]))
-        return state, {k: np.asarray(jax.device_get(v))[None] for k, v in metrics.items()}
+        return state, self.local.chunk_metrics(state, hp, evaluate, self.epsilons[0])
 
     def view(self, state: ApexState) -> host.HostView:
-        add_axis = lambda tree: jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], tree)
-        return host.HostView(agent=add_axis(state.agent), best_params=add_axis(state.best_params),
-                             best_eval_return=add_axis(state.best_eval_return),
-                             step=jnp.asarray([state.step], jnp.int32))
+        return self.local.view(state)
 
     def params_template(self):
         return self.local.params_template()

@@ -461,6 +461,19 @@ class HostTrainer:
         assert state.step == start, (state.step, start)
         for _ in range(num_iterations):
             self._iteration(state, hp)
+        epsilon = self.agent.exploration_parameter(hp, jnp.int32(state.step))
+        return state, self.chunk_metrics(state, hp, evaluate, epsilon)
+
+    def chunk_metrics(self, state, hp, evaluate: bool, epsilon) -> dict:
+        """The end of a chunk: an evaluation if due, then the chunk's metrics.
+
+        ``state``: a HostState, or any state with its bookkeeping fields (agent, step,
+        heldout_obs, best_params, best_eval_return, the finished-episode and loss
+        accumulators, evaluations; ``qlearn.distributed.apex`` passes its own). An
+        evaluation runs the greedy episodes, values the held-out states, keeps the best
+        parameters and resets the accumulators. Returns the JAX-native loop's metric
+        names, each as an array of shape [1] (one seed).
+        """
         loss_sum = jnp.asarray(state.loss_sum, jnp.float32)
         finite = common.all_finite(loss_sum, state.agent.params)
         if evaluate:
@@ -483,12 +496,12 @@ class HostTrainer:
         else:
             metrics = common.skipped_metrics()
         metrics.update(step=jnp.int32(state.step), evaluated=jnp.bool_(evaluate),
-                       finite=finite,
-                       epsilon=self.agent.exploration_parameter(hp, jnp.int32(state.step)))
-        return state, {k: np.asarray(jax.device_get(v))[None] for k, v in metrics.items()}
+                       finite=finite, epsilon=jnp.float32(epsilon))
+        return {k: np.asarray(jax.device_get(v))[None] for k, v in metrics.items()}
 
     def view(self, state: HostState) -> HostView:
-        """The state as the API's callback sees it (leading seed axis of 1)."""
+        """The state as the API's callback sees it (leading seed axis of 1); any state with
+        agent, best_params, best_eval_return and step (also ``apex``'s)."""
         add_axis = lambda tree: jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], tree)
         return HostView(agent=add_axis(state.agent), best_params=add_axis(state.best_params),
                         best_eval_return=add_axis(state.best_eval_return),
