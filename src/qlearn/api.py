@@ -324,7 +324,7 @@ def compare(grid: dict[str, list], config: DQNConfig | None = None, *,
     import itertools
 
     from qlearn.experiment.compare import (figure_estimate_vs_truth, figure_return_and_q,
-                                           summarise, write_table)
+                                           summarise, value_label, write_table)
 
     config = DQNConfig() if config is None else config
     agent_names = {f.name for f in dataclasses.fields(config)}
@@ -333,7 +333,7 @@ def compare(grid: dict[str, list], config: DQNConfig | None = None, *,
         overrides = dict(zip(grid, values))
         agent_over = {k: v for k, v in overrides.items() if k in agent_names}
         train_over = {k: v for k, v in overrides.items() if k not in agent_names}
-        label = ", ".join(f"{k}={_label(v)}" for k, v in overrides.items()
+        label = ", ".join(f"{k}={value_label(v)}" for k, v in overrides.items()
                           if len(grid[k]) > 1) or "base"
         agent_config, train_config = make_configs(
             dataclasses.replace(config, **agent_over), env=env, num_seeds=seeds,
@@ -352,14 +352,6 @@ def compare(grid: dict[str, list], config: DQNConfig | None = None, *,
     figure_estimate_vs_truth(runs, out / "estimate_vs_truth.png")
     figure_estimate_vs_truth(runs, out / "start_estimate_vs_truth.png", start_state=True)
     return table
-
-
-def _label(value) -> str:
-    if isinstance(value, bool):
-        return str(value).lower()
-    if isinstance(value, tuple):
-        return ",".join(map(str, value))
-    return str(value)
 
 
 def _comparable(config: dict | None) -> dict | None:

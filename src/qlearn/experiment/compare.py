@@ -18,6 +18,19 @@ import numpy as np
 from qlearn.diagnostics.statistics import bootstrap_interval, iqm
 from qlearn.experiment.plots import curve, steps_axis
 
+def value_label(value, float_digits: int | None = None) -> str:
+    """A config value as a configuration's name shows it: booleans lower-case, layer
+    sizes joined by commas, floats with ``float_digits`` significant digits (None: as
+    ``str``; a sweep's random draws use 4)."""
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, tuple):
+        return ",".join(map(str, value))
+    if isinstance(value, float) and float_digits is not None:
+        return f"{value:.{float_digits}g}"
+    return str(value)
+
+
 SUMMARY = (("final_return", "eval_return_mean", "last"),
            ("auc_return", "eval_return_mean", "mean"),
            ("overestimation", "overestimation", "mean"),

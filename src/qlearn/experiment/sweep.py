@@ -47,6 +47,7 @@ import numpy as np
 
 from qlearn.agents.registry import ALGOS
 from qlearn.errors import ConfigError
+from qlearn.experiment.compare import value_label
 from qlearn.loops.jax_native import TrainConfig
 
 SEARCHES = ("grid", "random")
@@ -311,13 +312,7 @@ def _parse_range(source, where, values: dict, default, search) -> dict:
 
 
 def _label(value) -> str:
-    if isinstance(value, bool):
-        return str(value).lower()
-    if isinstance(value, tuple):
-        return ",".join(map(str, value))
-    if isinstance(value, float):
-        return f"{value:.4g}"
-    return str(value)
+    return value_label(value, float_digits=4)
 
 
 def _draw(rng: np.random.Generator, values):
