@@ -67,19 +67,36 @@ PRESETS: dict[str, dict[str, dict]] = {
 }
 
 
+# The preset ``qlearn train --env ID`` takes when no preset is named (``for_env``);
+# CartPole-v1's is the defaults themselves.
+ENV_PRESETS: dict[str, str] = {}
+
+
+def for_env(env_id: str) -> str:
+    """The preset an env id takes by default ("" for none): its own (``ENV_PRESETS``),
+    "minatar" for a MinAtar id, "atari-nature" for an Atari id (``ALE/...``)."""
+    from qlearn.envs.atari import is_atari
+
+    if env_id in ENV_PRESETS:
+        return ENV_PRESETS[env_id]
+    if env_id.endswith("-MinAtar"):
+        return "minatar"
+    return "atari-nature" if is_atari(env_id) else ""
+
+
 def resolve(name: str, agent_options: dict, train_options: dict) -> tuple[dict, dict]:
     """(agent options, train options): the preset's values, overridden by the given ones.
 
-    ``name`` "" means no preset (the given options unchanged). The result's train options
+    ``name`` "" or "none" means no preset (the given options unchanged). The result's train options
     name the preset.
 
     Raises:
       ConfigError: an unknown preset.
     """
-    if not name:
-        return dict(agent_options), dict(train_options)
+    if not name or name == "none":
+        return dict(agent_options), {**train_options, "preset": ""}
     if name not in PRESETS:
-        raise ConfigError("preset", name, f"allowed: {', '.join(PRESETS)}")
+        raise ConfigError("preset", name, f"allowed: {', '.join(PRESETS)}, none")
     preset = PRESETS[name]
     return ({**preset["agent"], **agent_options},
             {**preset["train"], **train_options, "preset": name})

@@ -17,12 +17,13 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
+from qlearn.agents import optimizers
 from qlearn.agents.checks import check_replay_agent
 from qlearn.core.hyperparams import traced_floats
 from qlearn.core import exploration, losses, multistep, schedules, targets
 from qlearn.errors import (check_bools, check_choices, check_ints, check_positive,
                            check_unit_interval, is_number, require)
-from qlearn.networks.catalog import NETWORKS, make_network
+from qlearn.networks.catalog import NETWORKS, check_norm, make_network
 from qlearn.replay import uniform
 
 
@@ -37,9 +38,13 @@ class DQNConfig:
 
     Attributes:
       hidden_sizes: widths of the MLP's hidden layers.
+      norm: "none" or "layer_norm" (LayerNorm after each hidden affine map of the MLP
+        or the MinAtar CNN, as PQN's network).
       network: "mlp" (hidden_sizes, on flattened observations), "minatar_cnn" (Young &
         Tian 2019) or "nature_cnn" (Mnih et al. 2015); see ``qlearn.networks.catalog``.
       learning_rate: Adam step size (> 0).
+      learning_rate_decay: decay the step size linearly to 0 over the run's gradient
+        steps (the run's length is fixed when it starts; a longer run is a new run).
       adam_eps: Adam's epsilon (> 0).
       gamma: discount factor in [0, 1].
       batch_size: transitions per gradient step (>= 1).
@@ -82,7 +87,9 @@ class DQNConfig:
 
     hidden_sizes: tuple[int, ...] = (120, 84)
     network: str = "mlp"
+    norm: str = "none"
     learning_rate: float = 1e-2
+    learning_rate_decay: bool = False
     adam_eps: float = 1e-8
     gamma: float = 0.99
     batch_size: int = 128
@@ -111,7 +118,9 @@ class DQNConfig:
         """Check every field; a bad one is a one-line ConfigError."""
         check_replay_agent(self)
         check_ints(self, ("n_step",))
-        check_bools(self, ("double_q",))
+        check_bools(self, ("double_q", "learning_rate_decay"))
+        problem = check_norm(self.network, self.norm)
+        require(problem is None, "norm", self.norm, problem or "")
         check_positive(self, ("temperature",))
         check_unit_interval(self, ("td_lambda", "target_epsilon"))
         require(is_number(self.max_importance_ratio) and self.max_importance_ratio > 0,
@@ -133,27 +142,25 @@ class DQNState:
     opt_state: Any
 
 
-def _optimizer(hyperparams) -> optax.GradientTransformation:
-    """Global-norm clipping, then Adam; the step size is applied as a traced scale."""
-    return optax.chain(
-        optax.clip_by_global_norm(hyperparams["max_grad_norm"]),
-        optax.scale_by_adam(eps=hyperparams["adam_eps"]),
-        optax.scale(-hyperparams["learning_rate"]),
-    )
-
-
 class DQN:
     """DQN's pure functions for a given config and number of actions."""
 
-    def __init__(self, config: DQNConfig, num_actions: int):
+    def __init__(self, config: DQNConfig, num_actions: int, total_updates: int = 1):
         self.config = config
         self.num_actions = num_actions
-        self.network = make_network(config.network, num_actions, config.hidden_sizes)
+        self.total_updates = total_updates  # the step-size decay's length
+        self.network = make_network(config.network, num_actions, config.hidden_sizes,
+                                    config.norm)
+
+    def optimizer(self, hyperparams) -> optax.GradientTransformation:
+        """Clipping, Adam and the (constant or linearly decaying) traced step size."""
+        return optimizers.make(hyperparams, "adam", self.config.learning_rate_decay,
+                               self.total_updates)
 
     def init(self, key, example_obs, hyperparams) -> DQNState:
         """Fresh parameters (target = online) and optimiser state. example_obs: one obs."""
         params = self.network.init(key, jnp.asarray(example_obs)[None])
-        return DQNState(params, params, _optimizer(hyperparams).init(params))
+        return DQNState(params, params, self.optimizer(hyperparams).init(params))
 
     def q_values(self, params, obs):
         """obs: [batch, *obs_shape] -> [batch, num_actions]."""
@@ -238,7 +245,8 @@ class DQN:
         (loss, _), grads = jax.value_and_grad(self.loss, has_aux=True)(
             state.params, state.target_params, hyperparams, batch
         )
-        updates, opt_state = _optimizer(hyperparams).update(grads, state.opt_state, state.params)
+        updates, opt_state = self.optimizer(hyperparams).update(grads, state.opt_state,
+                                                                state.params)
         params = optax.apply_updates(state.params, updates)
         return DQNState(params, state.target_params, opt_state), loss
 

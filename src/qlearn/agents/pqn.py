@@ -28,12 +28,12 @@ import optax
 from flax import struct
 
 from qlearn.core import exploration, losses, multistep, schedules
+from qlearn.agents import optimizers
 from qlearn.agents.checks import check_learner
 from qlearn.errors import (check_bools, check_choices, check_ints, check_positive,
                            check_unit_interval, require)
 from qlearn.networks.catalog import NETWORKS, check_norm, make_network
 
-OPTIMIZERS = ("adam", "radam")
 
 
 @dataclass(frozen=True)
@@ -95,7 +95,7 @@ class PQNConfig:
         """Check every field; a bad one is a one-line ConfigError."""
         check_ints(self, ("rollout_steps", "num_epochs", "num_minibatches"))
         check_learner(self)
-        check_choices(self, {"network": NETWORKS[:2], "optimizer": OPTIMIZERS,
+        check_choices(self, {"network": NETWORKS[:2], "optimizer": optimizers.OPTIMIZERS,
                              "exploration": ("epsilon_greedy", "epsilon_greedy_mixture")})
         problem = check_norm(self.network, self.norm)
         require(problem is None, "norm", self.norm, problem or "")
@@ -127,18 +127,9 @@ class PQN:
                                     config.norm)
 
     def _optimizer(self, hyperparams) -> optax.GradientTransformation:
-        """Clipping, then Adam or RAdam; the (optionally decaying) step size is traced."""
         c = self.config
-        scale = (optax.scale_by_radam(eps=hyperparams["adam_eps"]) if c.optimizer == "radam"
-                 else optax.scale_by_adam(eps=hyperparams["adam_eps"]))
-        if c.learning_rate_decay:
-            step_size = optax.scale_by_schedule(
-                lambda count: -hyperparams["learning_rate"]
-                * jnp.maximum(1.0 - count / self.total_updates, 0.0))
-        else:
-            step_size = optax.scale(-hyperparams["learning_rate"])
-        return optax.chain(optax.clip_by_global_norm(hyperparams["max_grad_norm"]), scale,
-                           step_size)
+        return optimizers.make(hyperparams, c.optimizer, c.learning_rate_decay,
+                               self.total_updates)
 
     def init(self, key, example_obs, hyperparams) -> PQNState:
         """Fresh parameters and optimiser state. example_obs: one observation."""

@@ -26,7 +26,7 @@ from flax import struct
 
 from qlearn.core.hyperparams import traced_floats
 from qlearn.core import exploration, losses, schedules, targets
-from qlearn.agents.dqn import _optimizer
+from qlearn.agents import optimizers
 from qlearn.core.cem import cem_maximize
 from qlearn.agents.checks import check_replay_agent
 from qlearn.errors import check_ints, check_positive, is_number, require
@@ -166,7 +166,7 @@ class QTOpt:
         obs = jnp.asarray(example_obs)[None]
         action = jnp.zeros((1,) + self.action_shape, jnp.float32)
         params = jax.vmap(lambda k: self.network.init(k, obs, action))(jnp.stack(critic_keys))
-        return QTOptState(params, params, _optimizer(hyperparams).init(params), key)
+        return QTOptState(params, params, optimizers.make(hyperparams).init(params), key)
 
     def example_action(self):
         """One unbatched action, shaped as replay stores it."""
@@ -226,7 +226,7 @@ class QTOpt:
         key, cem_key = jax.random.split(state.key)
         (loss, _), grads = jax.value_and_grad(self.loss, has_aux=True)(
             state.params, state.target_params, hyperparams, batch, cem_key)
-        updates, opt_state = _optimizer(hyperparams).update(grads, state.opt_state, state.params)
+        updates, opt_state = optimizers.make(hyperparams).update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         return QTOptState(params, state.target_params, opt_state, key), loss
 

@@ -18,6 +18,7 @@ from pathlib import Path
 import qlearn.api as api
 from qlearn.cli.flags import add_config_flags, given
 from qlearn.errors import ConfigError, TrainingInterrupted
+from qlearn.experiment.results import CHECKPOINTS
 
 
 # TrainConfig fields that are not alternatives of a comparison.
@@ -180,6 +181,9 @@ def _cmd_train(args) -> int:
         return _report(result, out)
     if train_fields.get("offline") and "env" not in train_fields:
         train_fields["env"] = dataset.load(train_fields["offline"])[1].get("env")
+    if algo == "dqn" and "preset" not in train_fields and args.distributed is None \
+            and not train_fields.get("offline"):
+        _env_preset(train_fields)
     if args.distributed is not None and train_fields.get("loop", "auto") == "auto":
         train_fields["loop"] = "host"  # Ape-X actors step Gymnasium envs
     if train_fields.get("preset"):  # a preset's agent options are DQN's; flags override them
@@ -213,11 +217,32 @@ def _interrupted(stopped: TrainingInterrupted, out: Path) -> int:
     return 128 + stopped.signum
 
 
+def _env_preset(train_fields: dict) -> None:
+    """An env with a preset of its own (``presets.for_env``) takes it when none is named,
+    and says so in one line."""
+    from qlearn import presets
+    from qlearn.loops.train_config import TrainConfig
+
+    env = train_fields.get("env", TrainConfig.env)
+    name = presets.for_env(env)
+    if name:
+        train_fields["preset"] = name
+        print(f"qlearn: --env {env} takes preset {name!r} (flags override its values; "
+              f"--preset none for the plain defaults)", file=sys.stderr)
+
+
 def _report(result, out: Path) -> int:
-    last = [r for r in result.metrics if r["step"] == result.metrics[-1]["step"]]
+    rows = result.metrics
+    last = [r for r in rows if r["step"] == rows[-1]["step"]]
     mean = sum(r["eval_return_mean"] for r in last) / len(last)
-    print(f"final greedy eval return {mean:.1f} (mean over {len(last)} seed(s)) at step "
-          f"{int(last[0]['step'])}; run folder: {out}")
+    best = {}  # each seed's best evaluation (the one best.msgpack holds)
+    for r in rows:
+        if r["eval_return_mean"] == r["eval_return_mean"]:  # not NaN
+            best[r["seed"]] = max(best.get(r["seed"], -float("inf")), r["eval_return_mean"])
+    best_mean = sum(best.values()) / max(1, len(best))
+    seeds = f" (mean of {len(last)} seeds)" if len(last) > 1 else ""
+    print(f"final greedy return {mean:.1f} at step {int(last[0]['step'])}{seeds}; best "
+          f"{best_mean:.1f}, its parameters in {out / CHECKPOINTS['best']}; run folder: {out}")
     return 0
 
 

@@ -37,7 +37,11 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 from flax import struct
-from gymnax.environments import environment, spaces
+
+from qlearn.envs import gymnax_modules
+
+environment = gymnax_modules.environment()
+spaces = gymnax_modules.spaces()
 
 
 @struct.dataclass

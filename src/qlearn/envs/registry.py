@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import functools
 
-import gymnax
-
+from qlearn.envs import gymnax_modules
 from qlearn.envs.gridworld import GRIDWORLDS
 from qlearn.envs.probes import PROBES
 from qlearn.envs.sticky import StickyActions
@@ -59,7 +58,7 @@ def known_ids() -> list[str]:
     """Every id ``make`` accepts. Gymnasium's own toy-text ids are not among them: for
     training they stay Gymnasium's envs (the host loop); ``qlearn tabular`` reads them as
     the exact models of the same envs (``make_mdp``)."""
-    return ([i for i in gymnax.registered_envs if i not in _EXCLUDED] + list(PROBES)
+    return ([i for i in gymnax_modules.registered_ids() if i not in _EXCLUDED] + list(PROBES)
             + [i for i in tabular_ids() if i not in TABULAR_ALIASES])
 
 
@@ -78,10 +77,10 @@ def make(env_id: str, repeat_action_probability: float = 0.0):
     elif env_id in tabular_ids():
         env = TabularEnv(make_mdp(env_id), "coords" if env_id.endswith(_COORDS) else "onehot")
         env_params = env.default_params
-    elif env_id in _EXCLUDED or env_id not in gymnax.registered_envs:
+    elif env_id in _EXCLUDED or env_id not in gymnax_modules.registered_ids():
         raise ConfigError("env", env_id, f"unknown environment; allowed: {', '.join(known_ids())}")
     else:
-        env, env_params = gymnax.make(env_id)
+        env, env_params = gymnax_modules.make(env_id)
     if repeat_action_probability > 0:
         env = StickyActions(env, repeat_action_probability)
     return env, env_params

@@ -39,8 +39,9 @@ class ActionSpace:
 
 def from_gymnax(env, env_params) -> ActionSpace:
     """The action space of a gymnax env (a scalar box is a box of shape [1])."""
-    from gymnax.environments import spaces
+    from qlearn.envs.gymnax_modules import spaces as gymnax_spaces
 
+    spaces = gymnax_spaces()
     space = env.action_space(env_params)
     if isinstance(space, spaces.Discrete):
         return ActionSpace.discrete(space.n)

@@ -19,7 +19,10 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 from flax import struct
-from gymnax.environments import environment
+
+from qlearn.envs import gymnax_modules
+
+environment = gymnax_modules.environment()
 
 
 @struct.dataclass

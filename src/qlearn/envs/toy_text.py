@@ -39,7 +39,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
-from gymnax.environments import environment, spaces
+
+from qlearn.envs import gymnax_modules
+
+environment = gymnax_modules.environment()
+spaces = gymnax_modules.spaces()
 
 OBSERVATIONS = ("onehot", "coords")
 

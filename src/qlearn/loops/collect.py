@@ -10,7 +10,10 @@ from typing import Callable
 
 import jax
 import jax.numpy as jnp
-from gymnax.environments import spaces
+
+from qlearn.envs import gymnax_modules
+
+spaces = gymnax_modules.spaces()
 
 
 def uniform_policy(env, env_params) -> Callable:

@@ -126,9 +126,12 @@ class HostTrainer(interfaces.Trainer):
         self.observation_shape = tuple(probe.observation_space.shape)
         self.observation_dtype = probe.observation_space.dtype
         self.action_space = probe.action_space
+        sizes = skeleton.iteration_sizes(agent_config, train_config.num_envs)
         self._set_up(agent_config, train_config,
                      build_agent(agent_config, spaces.from_gymnasium(probe.action_space),
-                                 train_config.env))
+                                 train_config.env,
+                                 skeleton.total_updates(agent_config, train_config, sizes)),
+                     sizes)
         self.action_dtype = np.asarray(self.agent.example_action()).dtype  # as replay stores
         limit = getattr(probe.spec, "max_episode_steps", None) if probe.spec else None
         probe.close()

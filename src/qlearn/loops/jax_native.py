@@ -92,8 +92,7 @@ class JaxNativeTrainer(interfaces.Trainer):
         self.env, self.env_params = env, env_params
         self.observation_shape = tuple(env.observation_space(env_params).shape)
         sizes = skeleton.iteration_sizes(agent_config, train_config.num_envs)
-        total_updates = skeleton.final_step(train_config, sizes.iteration_steps) \
-            // sizes.iteration_steps * sizes.updates_per_iteration
+        total_updates = skeleton.total_updates(agent_config, train_config, sizes)
         self._set_up(agent_config, train_config,
                      build_agent(agent_config, spaces.from_gymnax(env, env_params),
                                  train_config.env, total_updates), sizes)

@@ -63,6 +63,14 @@ def iteration_sizes(agent_config, num_envs: int) -> IterationSizes:
     return IterationSizes(collect_steps, iteration_steps, updates)
 
 
+def total_updates(agent_config, train_config, sizes: IterationSizes) -> int:
+    """Gradient steps of the whole run (the length of a linear step-size decay): every
+    iteration's updates, less those of the iterations before ``learning_starts``."""
+    iterations = final_step(train_config, sizes.iteration_steps) // sizes.iteration_steps
+    waiting = getattr(agent_config, "learning_starts", 0) // sizes.iteration_steps
+    return max(1, (iterations - waiting) * sizes.updates_per_iteration)
+
+
 def validate_sizes(agent_config, train_config) -> None:
     """The checks that tie the agent's counts to the run's envs; one-line ConfigError."""
     num_envs = train_config.num_envs

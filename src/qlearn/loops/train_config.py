@@ -38,7 +38,11 @@ class TrainConfig:
         num_envs * max(1, train_period // num_envs) env steps).
       eval_period: env steps between greedy evaluations: one fires at the first
         iteration boundary at or past each multiple of it, and one at the end.
-      num_eval_episodes: greedy episodes per evaluation (>= 1).
+      num_eval_episodes: greedy episodes per evaluation (>= 1). Every evaluation
+        episode stops at the env's own step limit (gymnax's max_steps_in_episode, a
+        Gymnasium spec's max_episode_steps, 108k frames on Atari), else after
+        ``qlearn.loops.host.DEFAULT_EVAL_STEP_LIMIT`` (100k) steps, so no evaluation
+        can run away.
       checkpoint_period: env steps between full checkpoints of the run (>= 1); like
         evaluations, one is due at the first iteration boundary at or past each multiple.
       keep_checkpoints: how many of the newest full checkpoints to keep (>= 1).
@@ -68,7 +72,7 @@ class TrainConfig:
     eval_period: int = 2_000
     checkpoint_period: int = 20_000
     keep_checkpoints: int = 3
-    num_eval_episodes: int = 10
+    num_eval_episodes: int = 20
     num_heldout_states: int = 512
     diagnose_overestimation: bool = False
     seed: int = 0
