@@ -141,11 +141,15 @@ def test_cli_preset_recorded_in_config_json(tmp_path, capsys):
     import json
 
     out = tmp_path / "run"
-    code = main(["train", "--env", "Breakout-MinAtar", "--preset", "minatar", "--total-steps",
+    # no --preset: a MinAtar id takes the minatar preset and says so in one line
+    code = main(["train", "--env", "Breakout-MinAtar", "--total-steps",
                  "64", "--num-envs", "4", "--train-period", "4", "--learning-starts", "32",
                  "--eval-period", "64", "--num-eval-episodes", "1", "--num-heldout-states", "8",
                  "--buffer-size", "128", "--out", str(out), "--no-progress"])
     assert code == 0
+    notes = [line for line in capsys.readouterr().err.splitlines() if "preset" in line]
+    assert notes == ["qlearn: --env Breakout-MinAtar takes preset 'minatar' (flags override "
+                     "its values; --preset none for the plain defaults)"]
     config = json.loads((out / "config.json").read_text())
     assert config["train"]["preset"] == "minatar"
     assert config["agent"]["network"] == "minatar_cnn"
@@ -154,6 +158,20 @@ def test_cli_preset_recorded_in_config_json(tmp_path, capsys):
     code = main(["train", "--env", "Breakout-MinAtar", "--preset", "nope"])
     assert code == 2
     assert capsys.readouterr().err.strip().count("\n") == 0
+
+
+@pytest.mark.unit
+def test_env_presets_by_id():
+    from qlearn import presets
+
+    assert presets.for_env("Breakout-MinAtar") == "minatar"
+    assert presets.for_env("ALE/Breakout-v5") == "atari-nature"
+    assert presets.for_env("CartPole-v1") == ""  # the defaults are CartPole's own
+    assert presets.for_env("Probe-TwoStep") == ""
+    for env_id, name in presets.ENV_PRESETS.items():
+        assert presets.for_env(env_id) == name and name in presets.PRESETS
+    agent, train = presets.resolve("none", {"gamma": 0.5}, {"total_steps": 10})
+    assert agent == {"gamma": 0.5} and train == {"total_steps": 10, "preset": ""}
 
 
 def _random_policy_return(env_id, num_envs=64, steps=3_000):

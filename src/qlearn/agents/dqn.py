@@ -31,10 +31,12 @@ from qlearn.replay import uniform
 class DQNConfig:
     """Every DQN option, each stated once. Counts are in environment steps.
 
-    The defaults solve CartPole-v1 quickly on a CPU: many cheap environment steps (16
-    envs, see TrainConfig) and few gradient steps (one per 16 env steps), Double DQN,
-    squared loss and a large Adam step. They were chosen by a sweep on CartPole; see the
-    documentation's Benchmarks page (docs/benchmarks.md).
+    The defaults solve CartPole-v1 quickly on a CPU and END solved: many cheap
+    environment steps (16 envs, see TrainConfig) and few gradient steps (one per 16 env
+    steps), Double DQN, squared loss, LayerNorm, a large Adam step (5e-3) decaying linearly
+    to 0 over the run, and a target copy every 200 env steps. They were chosen by a sweep
+    on CartPole judged on the end of the run (benchmarks/defaults.py; the table is in the
+    documentation's Benchmarks page, docs/benchmarks.md).
 
     Attributes:
       hidden_sizes: widths of the MLP's hidden layers.
@@ -87,9 +89,9 @@ class DQNConfig:
 
     hidden_sizes: tuple[int, ...] = (120, 84)
     network: str = "mlp"
-    norm: str = "none"
-    learning_rate: float = 1e-2
-    learning_rate_decay: bool = False
+    norm: str = "layer_norm"
+    learning_rate: float = 5e-3
+    learning_rate_decay: bool = True
     adam_eps: float = 1e-8
     gamma: float = 0.99
     batch_size: int = 128
@@ -97,7 +99,7 @@ class DQNConfig:
     learning_starts: int = 2_048
     train_period: int = 16
     num_gradient_steps: int = 1
-    target_update_period: int = 400
+    target_update_period: int = 200
     tau: float = 1.0
     double_q: bool = True
     loss: str = "squared"
@@ -145,17 +147,18 @@ class DQNState:
 class DQN:
     """DQN's pure functions for a given config and number of actions."""
 
-    def __init__(self, config: DQNConfig, num_actions: int, total_updates: int = 1):
+    def __init__(self, config: DQNConfig, num_actions: int, total_updates: int | None = None):
         self.config = config
         self.num_actions = num_actions
-        self.total_updates = total_updates  # the step-size decay's length
+        # the step-size decay's length (the run's gradient steps); None: a constant step
+        self.total_updates = total_updates
         self.network = make_network(config.network, num_actions, config.hidden_sizes,
                                     config.norm)
 
     def optimizer(self, hyperparams) -> optax.GradientTransformation:
         """Clipping, Adam and the (constant or linearly decaying) traced step size."""
-        return optimizers.make(hyperparams, "adam", self.config.learning_rate_decay,
-                               self.total_updates)
+        decay = self.config.learning_rate_decay and self.total_updates is not None
+        return optimizers.make(hyperparams, "adam", decay, self.total_updates or 1)
 
     def init(self, key, example_obs, hyperparams) -> DQNState:
         """Fresh parameters (target = online) and optimiser state. example_obs: one obs."""

@@ -35,11 +35,12 @@ def traced_hyperparams(config) -> dict:
     return traced_floats(config)
 
 
-def build_agent(config, space: ActionSpace, env_label, total_updates: int = 1):
+def build_agent(config, space: ActionSpace, env_label, total_updates: int | None = None):
     """The agent (``qlearn.loops.interfaces.Agent``) of ``config`` for an env's action
     space; a one-line ConfigError naming the env when the kinds do not match (DQN and PQN
     need discrete actions, QT-Opt a bounded 1-D box). ``total_updates``: gradient steps
-    of the whole run (the length of the step-size decay of PQN and DQN)."""
+    of the whole run (the length of the step-size decay of PQN and DQN; None where
+    nothing trains)."""
     if isinstance(config, qt_opt.QTOptConfig):
         if space.kind == "other":
             raise ConfigError("env", env_label, "has an action space that is neither discrete "
@@ -58,5 +59,5 @@ def build_agent(config, space: ActionSpace, env_label, total_updates: int = 1):
         raise ConfigError("env", env_label, f"has a continuous action space; {name} needs "
                           f"discrete actions")
     if isinstance(config, pqn.PQNConfig):
-        return pqn.PQN(config, space.num_actions, total_updates)
+        return pqn.PQN(config, space.num_actions, total_updates or 1)
     return dqn.DQN(config, space.num_actions, total_updates)
