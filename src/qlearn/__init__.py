@@ -1,11 +1,31 @@
-"""qlearn: Q-learning from the Bellman equation to deep Q-networks, on JAX."""
+"""qlearn: Q-learning from the Bellman equation to deep Q-networks, on JAX.
+
+The names below are loaded on first use (so that ``import qlearn`` and the ``qlearn``
+command start without importing JAX; the command catches Ctrl-C from its first line).
+"""
+
+from __future__ import annotations
+
+import importlib
 
 from qlearn._version import __version__  # noqa: F401
-from qlearn.agents.dqn import DQNConfig
-from qlearn.api import SweepResult, TrainResult, evaluate, load, resume, sweep, train
-from qlearn.errors import ConfigError
-from qlearn.loops.jax_native import make_trainer
-from qlearn.loops.train_config import TrainConfig
 
-__all__ = ["ConfigError", "DQNConfig", "SweepResult", "TrainConfig", "TrainResult", "evaluate",
-           "load", "make_trainer", "resume", "sweep", "train"]
+_EXPORTS = {"ConfigError": "qlearn.errors", "DQNConfig": "qlearn.agents.dqn",
+            "SweepResult": "qlearn.api", "TrainResult": "qlearn.api",
+            "evaluate": "qlearn.api", "load": "qlearn.api", "resume": "qlearn.api",
+            "sweep": "qlearn.api", "train": "qlearn.api",
+            "make_trainer": "qlearn.loops.jax_native", "TrainConfig": "qlearn.loops.train_config"}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'qlearn' has no attribute {name!r}")
+    value = getattr(importlib.import_module(_EXPORTS[name]), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_EXPORTS))

@@ -29,6 +29,7 @@ from qlearn.experiment.compile_cache import enable_compilation_cache
 from qlearn.experiment.configs import make_configs
 from qlearn.experiment.driver import drive, resume, run_trial
 from qlearn.experiment.results import CHECKPOINTS, TrainResult, load
+from qlearn.experiment.run_folder import check_output_path
 from qlearn.experiment.sweep_run import SweepResult, run_sweep as sweep
 from qlearn.envs import registry, spaces
 from qlearn.loops import collect as collection
@@ -159,14 +160,14 @@ def record_video(run_dir: str | Path, path: str | Path | None = None, seed: int 
     from qlearn.loops import recording
 
     result = load(run_dir)
-    if not isinstance(seed_index, int) or not 0 <= seed_index < result.train_config.num_seeds:
+    if not is_int(seed_index) or not 0 <= seed_index < result.train_config.num_seeds:
         raise ConfigError("seed_index", seed_index,
                           f"must be in [0, {result.train_config.num_seeds})")
     params = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[seed_index],
                                     result.chosen_params(which))
     trainer = select.make_trainer(result.agent_config,
                                   dataclasses.replace(result.train_config, offline=""))
-    path = Path(run_dir) / "video.mp4" if path is None else Path(path)
+    path = Path(run_dir) / "video.mp4" if path is None else check_output_path(path, "video")
     if path.suffix.lower() not in video.FORMATS:
         raise ConfigError("video", str(path), f"allowed file types: {', '.join(video.FORMATS)}")
     frames, total = recording.episode(trainer, params, seed)
@@ -194,6 +195,7 @@ def collect(env: str, policy: str | Path = "random", steps: int = 100_000, *,
                                 ("seed", seed, 0)):
         require(is_int(value) and value >= lowest, name, value,
                 f"must be an integer >= {lowest}")
+    out = check_output_path(out)
     if env not in registry.known_ids():
         raise ConfigError("env", env, f"unknown environment; allowed: "
                           f"{', '.join(registry.known_ids())}")

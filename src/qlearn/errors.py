@@ -1,8 +1,18 @@
-"""The one error type for bad user input."""
+"""The error types for bad user input, and the check helpers every config uses.
+
+``ConfigError`` (a bad value: the CLI prints it as ``--flag=value: allowed``) and
+``UserError`` (a folder, file or resource the user named: printed as is) are one line and
+exit status 2; ``RunWriteError`` (the run folder could not be written once training had
+begun) and ``TrainingDiverged`` exit 1. ``QlearnWarning`` is a run that will go but
+cannot learn, printed by the CLI as one line.
+"""
 
 from __future__ import annotations
 
 import math
+
+# The largest count a compiled program holds: step counters and periods are int32.
+INT32_MAX = 2**31 - 1
 
 
 class ConfigError(ValueError):
@@ -25,8 +35,40 @@ class ConfigError(ValueError):
         return f"--{name}={self.value!r}: {self.allowed}"
 
 
-class RunFolderError(ValueError):
-    """A run folder, metrics file or checkpoint that is missing, corrupt or incompatible."""
+class UserError(ValueError):
+    """A one-line error about something the user named (a folder, a file, the machine's
+    memory); the CLI prints ``qlearn: error: <message>`` and exits with status 2."""
+
+
+class RunFolderError(UserError):
+    """A run folder, metrics file or checkpoint that is missing, corrupt or incompatible,
+    or in use by another process."""
+
+
+class CorruptFileError(RunFolderError):
+    """A checkpoint or parameter file that fails its checksum or does not parse (a
+    resumed run falls back to an older checkpoint)."""
+
+
+class ResourceError(UserError):
+    """A run that needs more than this machine has (memory), refused before allocating."""
+
+
+class RunWriteError(Exception):
+    """The run folder could not be written once training had begun (a full or read-only
+    disk): one line naming the file and the reason; the CLI exits with status 1. The
+    checkpoints already written stay intact."""
+
+
+class QlearnWarning(UserWarning):
+    """A run that goes but cannot learn as configured (the CLI prints it as one line)."""
+
+
+def os_error_message(error: OSError) -> str:
+    """An OSError as one line: the path(s) it names and the reason."""
+    reason = error.strerror or str(error)
+    names = [str(n) for n in (error.filename, getattr(error, "filename2", None)) if n]
+    return f"{' -> '.join(names)}: {reason}" if names else reason
 
 
 class TrainingInterrupted(Exception):
@@ -78,12 +120,16 @@ def is_number(value) -> bool:
             and not isinstance(value, (bool, np.bool_)) and not math.isnan(value))
 
 
-def check_ints(config, names, lowest: int = 1) -> None:
-    """Each named field of ``config`` is an integer >= ``lowest``."""
+def check_ints(config, names, lowest: int = 1, highest: int = INT32_MAX) -> None:
+    """Each named field of ``config`` is an integer in [``lowest``, ``highest``] (by
+    default at most what the compiled program's int32 counters hold)."""
     for name in names:
         value = getattr(config, name)
         require(is_int(value) and value >= lowest, name, value,
                 f"must be an integer >= {lowest}")
+        require(value <= highest, name, value, f"must be an integer <= {highest} "
+                f"(counts are int32 in the compiled program)" if highest == INT32_MAX
+                else f"must be an integer <= {highest}")
 
 
 def check_bools(config, names) -> None:

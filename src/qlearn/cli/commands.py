@@ -16,8 +16,9 @@ import time
 from pathlib import Path
 
 import qlearn.api as api
-from qlearn.cli.flags import add_config_flags, given
-from qlearn.errors import ConfigError, TrainingInterrupted
+from qlearn.cli.flags import add_config_flags, given, parse_path
+from qlearn.errors import ConfigError, RunFolderError, TrainingInterrupted
+from qlearn.experiment.run_folder import check_output_path
 
 
 # TrainConfig fields that are not alternatives of a comparison.
@@ -54,10 +55,10 @@ def add_parsers(sub, algo: str = "dqn") -> None:
                             "actions, no replay or target network) (default: dqn)")
     add_config_flags(train, TrainConfig)
     add_config_flags(train, ALGOS[algo])
-    train.add_argument("--out", type=Path, default=None,
+    train.add_argument("--out", type=parse_path, default=None,
                        help="run folder (default: runs/dqn-ENV-TIMESTAMP)")
     train.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    train.add_argument("--resume", type=Path, default=None, metavar="RUN",
+    train.add_argument("--resume", type=parse_path, default=None, metavar="RUN",
                        help="continue RUN from its newest checkpoint (no other config flags)")
     train.add_argument("--distributed", choices=("apex",), default=None,
                        help="apex: distributed actors + replay + one learner on Ray "
@@ -77,7 +78,7 @@ def add_parsers(sub, algo: str = "dqn") -> None:
                          help="random, or a run folder (its final seed-0 parameters with "
                               "the exploration of the end of its training)")
     collect.add_argument("--steps", type=int, default=100_000, help="env steps to collect")
-    collect.add_argument("--out", type=Path, required=True, help="dataset file (.npz)")
+    collect.add_argument("--out", type=parse_path, required=True, help="dataset file (.npz)")
     collect.add_argument("--seed", type=int, default=0)
     collect.add_argument("--num-envs", dest="num_envs", type=int, default=16)
 
@@ -89,7 +90,7 @@ def add_parsers(sub, algo: str = "dqn") -> None:
     add_config_flags(compare, DQNConfig, as_lists=True)
     compare.add_argument("--env", default="CartPole-v1")
     compare.add_argument("--seeds", dest="num_seeds", type=int, default=5)
-    compare.add_argument("--out", type=Path, default=None,
+    compare.add_argument("--out", type=parse_path, default=None,
                          help="folder (default: runs/compare-TIMESTAMP)")
     compare.add_argument("--no-progress", action="store_true")
 
@@ -100,11 +101,11 @@ def add_parsers(sub, algo: str = "dqn") -> None:
                     "one folder: table.csv, table.md, figures and runs/<trial>/. Running the "
                     "same spec into the same folder again skips finished trials and resumes "
                     "interrupted ones.")
-    sweep.add_argument("spec", type=Path, metavar="SPEC")
+    sweep.add_argument("spec", type=parse_path, metavar="SPEC")
     sweep.add_argument("--backend", choices=("local", "ray"), default="local",
                        help="local: trials one after another in this process; ray: each "
                             "trial a Ray task (pip install 'qlearn[ray]') (default: local)")
-    sweep.add_argument("--out", type=Path, default=None,
+    sweep.add_argument("--out", type=parse_path, default=None,
                        help="sweep folder (default: runs/sweep-<SPEC name>)")
     sweep.add_argument("--ray-address", default=None, metavar="ADDR",
                        help="Ray cluster to use, e.g. ray://head:10001 or auto (default: "
@@ -123,24 +124,24 @@ def add_parsers(sub, algo: str = "dqn") -> None:
     demo = sub.add_parser("demo", help="reproducible experiments")
     demo.add_argument("name", choices=("overestimation",))
     demo.add_argument("--seeds", type=int, default=10)
-    demo.add_argument("--out", type=Path, default=None,
+    demo.add_argument("--out", type=parse_path, default=None,
                       help="folder (default: runs/demo-NAME-TIMESTAMP)")
     demo.add_argument("--no-progress", action="store_true")
 
     evaluate = sub.add_parser("evaluate", help="greedy returns of a saved run")
-    evaluate.add_argument("run", type=Path)
+    evaluate.add_argument("run", type=parse_path)
     evaluate.add_argument("--episodes", type=int, default=10)
     evaluate.add_argument("--seed", type=int, default=1, help="evaluation seed")
     evaluate.add_argument("--params", choices=("final", "best"), default="final",
                           help="final parameters, or those of the best evaluation")
-    evaluate.add_argument("--video", type=Path, nargs="?", const=True, default=None,
+    evaluate.add_argument("--video", type=parse_path, nargs="?", const=True, default=None,
                           metavar="PATH", help="also write a video of one greedy episode "
                           "(.mp4 or .gif; default RUN/video.mp4)")
 
     plot = sub.add_parser("plot", help="overlay learning curves of runs")
-    plot.add_argument("runs", type=Path, nargs="+")
+    plot.add_argument("runs", type=parse_path, nargs="+")
     plot.add_argument("--metric", default="eval_return_mean")
-    plot.add_argument("--out", type=Path, default=Path("learning_curves.png"))
+    plot.add_argument("--out", type=parse_path, default=Path("learning_curves.png"))
 
 
 def _cmd_train(args) -> int:
@@ -189,8 +190,8 @@ def _cmd_train(args) -> int:
                                                       **train_fields)
     if args.distributed is not None:
         ApexConfig(**apex_fields).validate(agent_config, train_config)
-    out = args.out or Path("runs") / (f"{algo}-{train_config.env}-"
-                                      f"{time.strftime('%Y%m%d-%H%M%S')}")
+    out = check_output_path(args.out or Path("runs") / (f"{algo}-{train_config.env}-"
+                                                        f"{time.strftime('%Y%m%d-%H%M%S')}"))
     if (out / "config.json").exists():
         raise ConfigError("out", str(out), "already holds a run; choose another folder, or "
                           "continue it with --resume")
@@ -232,6 +233,7 @@ def _cmd_compare(args) -> int:
 
 
 def _run_compare(grid, config, env, seeds, out, progress, options) -> int:
+    out = check_output_path(out)
     if (out / "table.md").exists():
         raise ConfigError("out", str(out), "already holds a comparison; choose another folder")
     api.enable_compilation_cache()
@@ -249,7 +251,7 @@ def _run_compare(grid, config, env, seeds, out, progress, options) -> int:
 def _cmd_sweep(args) -> int:
     if args.ray_address is not None and args.backend != "ray":
         raise ConfigError("ray_address", args.ray_address, "needs --backend ray")
-    out = args.out or Path("runs") / f"sweep-{args.spec.stem}"
+    out = check_output_path(args.out or Path("runs") / f"sweep-{args.spec.stem}")
     api.enable_compilation_cache()
     try:
         result = api.sweep(args.spec, out, backend=args.backend, ray_address=args.ray_address,
@@ -287,6 +289,7 @@ def _cmd_demo(args) -> int:
 
 
 def _cmd_collect(args) -> int:
+    check_output_path(args.out)
     if args.out.exists():
         raise ConfigError("out", str(args.out), "already exists; choose another file")
     api.enable_compilation_cache()
@@ -318,7 +321,12 @@ def _cmd_plot(args) -> int:
 
     if args.metric not in METRIC_COLUMNS[2:]:
         raise ConfigError("metric", args.metric, f"allowed: {', '.join(METRIC_COLUMNS[2:])}")
+    plots.check_figure_path(args.out)
     runs = {str(run): read_metrics(run) for run in args.runs}
+    for run, rows in runs.items():
+        if not rows:
+            raise RunFolderError(f"{run}: no metrics rows yet (the run has not evaluated); "
+                                 f"nothing to plot")
     path = plots.learning_curves(runs, args.out, column=args.metric)
     print(f"wrote {path}")
     return 0

@@ -14,6 +14,7 @@ import argparse
 import dataclasses
 import functools
 import re
+from pathlib import Path
 
 # Field names whose flag is spelled differently (for every command).
 FLAG_NAMES = {"num_seeds": "seeds", "num_episodes": "episodes", "slip_prob": "slip"}
@@ -53,12 +54,22 @@ def parse_bool(text: str) -> bool:
 
 
 def parse_sizes(text: str) -> tuple[int, ...]:
+    """"128,128" -> (128, 128); an empty entry ("128,,128", "128,") is refused."""
     try:
-        return tuple(int(part) for part in text.replace(" ", "").split(",") if part)
+        return tuple(int(part) for part in text.replace(" ", "").split(","))
     except ValueError:
         raise argparse.ArgumentTypeError(
             f"invalid layer sizes: {text!r} (use comma-separated integers, e.g. 128,128)"
         ) from None
+
+
+def parse_path(text: str) -> Path:
+    """A path flag's value; the empty string (which would mean the current folder) is
+    refused."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError(f"invalid path: {text!r} (an empty path would "
+                                         f"write into the current folder)")
+    return Path(text)
 
 
 def _item_parser(default):

@@ -17,8 +17,9 @@ import dataclasses
 import time
 from pathlib import Path
 
-from qlearn.cli.flags import add_config_flags, given
-from qlearn.errors import ConfigError
+from qlearn.cli.flags import add_config_flags, given, parse_path
+from qlearn.experiment.run_folder import check_output_path
+from qlearn.errors import ConfigError, is_int
 
 
 def add_parsers(sub) -> None:
@@ -41,14 +42,14 @@ def add_parsers(sub) -> None:
     tab.add_argument("--evaluation", default="exact", metavar="METHOD",
                      help="policy evaluation of policy_iteration: "
                           f"{' or '.join(tabular_run.EVALUATIONS)} (default: exact)")
-    tab.add_argument("--out", type=Path, default=None,
+    tab.add_argument("--out", type=parse_path, default=None,
                      help="run folder (default: runs/tabular-ENV-ALGO-TIMESTAMP)")
     tab.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
     grid = sub.add_parser(
         "gridworld", help="the lecture's GridWorld: policy iteration, Q-learning, exploration")
     add_config_flags(grid, tabular_run.GridworldConfig)
-    grid.add_argument("--out", type=Path, default=None,
+    grid.add_argument("--out", type=parse_path, default=None,
                       help="folder for the figures (default: runs/gridworld-TIMESTAMP)")
 
 
@@ -66,13 +67,13 @@ def _cmd_tabular(args) -> int:
     budget = run_fields.get("total_steps", run_fields.get("num_episodes",
                                                           td.TDRunConfig.num_episodes))
     if "num_evals" not in run_fields:
-        ok = isinstance(budget, int) and budget >= 1
+        ok = is_int(budget) and budget >= 1
         run_fields["num_evals"] = td.default_num_evals(budget) if ok else 1
     run = td.TDRunConfig(**run_fields)
     algo = args.algo if args.algo in td.ALGOS else "q_learning"  # planning: only gamma
     config = td.TDConfig(algo=algo, **given(args, td.TDConfig, skip=("algo",)))
-    out = args.out or Path("runs") / (f"tabular-{args.env}-{args.algo}-"
-                                      f"{time.strftime('%Y%m%d-%H%M%S')}")
+    out = check_output_path(args.out or Path("runs") / (
+        f"tabular-{args.env}-{args.algo}-{time.strftime('%Y%m%d-%H%M%S')}"))
     result = tabular_run.run_tabular(args.env, args.algo, config, run, out,
                                      evaluation=args.evaluation,
                                      progress=not args.no_progress)
@@ -99,7 +100,8 @@ def _cmd_gridworld(args) -> int:
 
     config = dataclasses.replace(tabular_run.GridworldConfig(),
                                  **given(args, tabular_run.GridworldConfig))
-    out = args.out or Path("runs") / f"gridworld-{time.strftime('%Y%m%d-%H%M%S')}"
+    out = check_output_path(args.out or Path("runs") / f"gridworld-"
+                            f"{time.strftime('%Y%m%d-%H%M%S')}")
     print(tabular_run.run_gridworld(config, out))
     print(f"\nfigures: {out / 'policy_iteration.png'}, {out / 'q_learning.png'}, "
           f"{out / 'exploration.png'}")

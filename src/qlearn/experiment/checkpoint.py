@@ -17,7 +17,7 @@ import jax
 import numpy as np
 from flax import serialization, traverse_util
 
-from qlearn.errors import RunFolderError
+from qlearn.errors import CorruptFileError, RunFolderError
 from qlearn.experiment.run_folder import write_atomic
 
 MAGIC = b"QLEARN-CHECKPOINT 1\n"
@@ -46,17 +46,26 @@ def _read_payload(path: Path, data: bytes | None = None) -> dict:
             data = Path(path).read_bytes()
         except FileNotFoundError:
             raise RunFolderError(f"{path}: checkpoint not found") from None
+        except OSError as e:
+            raise RunFolderError(f"{path}: checkpoint cannot be read "
+                                 f"({e.strerror or e})") from None
     if not data.startswith(MAGIC):
-        raise RunFolderError(f"{path}: not a qlearn checkpoint of format 1 (bad header)")
+        raise CorruptFileError(f"{path}: not a qlearn checkpoint of format 1 (bad header)")
     rest = data[len(MAGIC):]
     digest, _, payload = rest.partition(b"\n")
     if hashlib.sha256(payload).hexdigest().encode() != digest:
-        raise RunFolderError(f"{path}: corrupt checkpoint (checksum mismatch: truncated or "
-                             f"altered)")
+        raise CorruptFileError(f"{path}: corrupt checkpoint (checksum mismatch: truncated "
+                               f"or altered)")
     try:
         return serialization.msgpack_restore(payload)
     except Exception as e:  # a payload that passed its checksum but does not parse
-        raise RunFolderError(f"{path}: corrupt checkpoint ({type(e).__name__})") from None
+        raise CorruptFileError(f"{path}: corrupt checkpoint ({type(e).__name__})") from None
+
+
+def verify(path: Path, data: bytes | None = None) -> None:
+    """Check a checkpoint file's (or its bytes') magic line and checksum; raises
+    CorruptFileError (or RunFolderError: missing, unreadable) otherwise."""
+    _read_payload(path, data)
 
 
 def read_header(path: Path) -> dict:

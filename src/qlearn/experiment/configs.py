@@ -8,12 +8,24 @@ import json
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from qlearn import presets
 from qlearn.agents.dqn import DQNConfig
-from qlearn.agents.registry import config_class
+from qlearn.agents.registry import ALGOS, config_class
 from qlearn.errors import ConfigError, RunFolderError
 from qlearn.loops import select
 from qlearn.loops.train_config import TrainConfig
+
+
+def _plain(value):
+    """NumPy scalars (and tuples of them) as Python numbers, so that every field takes
+    them alike (``errors.is_int``) and config.json can hold them."""
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, tuple):
+        return tuple(_plain(v) for v in value)
+    return value
 
 
 def make_configs(config=None, **options) -> tuple[Any, TrainConfig]:
@@ -26,6 +38,14 @@ def make_configs(config=None, **options) -> tuple[Any, TrainConfig]:
     combined with a ``config`` object. The loop is recorded resolved ("auto" becomes
     "jax_native" or "host"), so config.json says which loop ran.
     """
+    if isinstance(config, str):  # an algorithm's name: its default config
+        config = config_class(config)()
+    if config is not None and not (dataclasses.is_dataclass(config)
+                                   and type(config) in ALGOS.values()):
+        raise ConfigError("config", type(config).__name__, f"must be an agent config "
+                          f"({', '.join(cls.__name__ for cls in ALGOS.values())}), an "
+                          f"algorithm name ({', '.join(ALGOS)}) or None")
+    options = {name: _plain(value) for name, value in options.items()}
     agent_cls = DQNConfig if config is None else type(config)
     agent_names = {f.name for f in dataclasses.fields(agent_cls)}
     train_names = {f.name for f in dataclasses.fields(TrainConfig)}
@@ -43,6 +63,8 @@ def make_configs(config=None, **options) -> tuple[Any, TrainConfig]:
     if isinstance(agent_options.get("hidden_sizes"), list):
         agent_options["hidden_sizes"] = tuple(agent_options["hidden_sizes"])
     config = dataclasses.replace(agent_cls() if config is None else config, **agent_options)
+    config = dataclasses.replace(config, **{f.name: _plain(getattr(config, f.name))
+                                            for f in dataclasses.fields(config)})
     train_config = TrainConfig(**train_options)
     select.validate(config, train_config)
     return config, dataclasses.replace(train_config, loop=select.loop_name(train_config))

@@ -8,6 +8,10 @@ due (every ``checkpoint_period`` env steps, at the end, and when SIGINT/SIGTERM 
 run to stop), and finally writes the final and best parameters. ``resume`` and
 ``run_trial`` (a sweep's trial, whose folder another process writes) start from a
 checkpoint and go through the same ``drive``.
+
+A run folder has one writer: ``drive`` (and ``resume``) hold its lock
+(``hold_run_folder``) for the life of the run, taken before anything is written; a fresh
+run refuses a folder that already holds one.
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ import contextlib
 import re
 import signal
 import threading
+import warnings
 from pathlib import Path
 from typing import Callable
 
@@ -23,15 +28,21 @@ import jax
 import numpy as np
 
 from qlearn.agents.registry import algo_name
-from qlearn.errors import RunFolderError, TrainingInterrupted
+from qlearn.errors import (CorruptFileError, QlearnWarning, RunFolderError, RunWriteError,
+                           TrainingInterrupted, os_error_message)
 from qlearn.experiment import checkpoint
 from qlearn.experiment.clock import process_seconds
 from qlearn.experiment.configs import comparable, configs_from_dict
+from qlearn.experiment.preflight import check_memory, warn_cannot_learn
 from qlearn.experiment.progress import ProgressBar
-from qlearn.experiment.results import TrainResult, write_final
-from qlearn.experiment.run_folder import RunWriter, config_dict, read_config, rows_from_metrics, \
-    write_atomic
+from qlearn.experiment.results import TrainResult, is_finished, write_final
+from qlearn.experiment.run_folder import RunWriter, check_output_path, config_dict, hold, \
+    read_config, rows_from_metrics, write_atomic
 from qlearn.loops import select, skeleton
+
+# The lock every writer of a run folder holds (train, resume, sweep trials, Ape-X):
+# ``with hold_run_folder(path): ...`` (``qlearn.experiment.run_folder.hold``).
+hold_run_folder = hold
 
 _STEP_FILE = re.compile(r"step_(\d+)\.ckpt$")
 
@@ -81,6 +92,20 @@ def latest_checkpoint(run_dir: Path) -> Path:
     return found[-1]
 
 
+def newest_intact(paths, read=None):
+    """The first of ``paths`` (newest first) whose file passes ``read`` (default: its
+    checksum), as (path, what ``read`` returned); each corrupt one skipped with a
+    one-line QlearnWarning. None when none is intact."""
+    read = read or (lambda path: checkpoint.verify(path))
+    for path in paths:
+        try:
+            return path, read(path)
+        except CorruptFileError as error:
+            warnings.warn(f"{error}; falling back to the previous checkpoint", QlearnWarning,
+                          stacklevel=2)
+    return None
+
+
 def write_run_checkpoint(out: Path, step: int, data: bytes, keep: int) -> Path:
     """Write the checkpoint file bytes ``data`` as checkpoints/step_<step>.ckpt
     (atomically) and delete all but the newest ``keep`` (by step)."""
@@ -106,7 +131,8 @@ def load_state(trainer, path, refusal: str, data: bytes | None = None):
 def drive(trainer, out=None, progress: bool = False, tensorboard: bool = True,
           on_chunk: Callable[[list[dict]], None] | None = None, state=None, rows=None,
           wall_offset: float = 0.0, checkpoint_sink=None, handle_signals: bool = True,
-          extra_config: dict | None = None) -> TrainResult:
+          extra_config: dict | None = None, resuming: bool = False,
+          resumed_from=None) -> TrainResult:
     """Run ``trainer`` to its end and own everything around it.
 
     Args:
@@ -120,13 +146,41 @@ def drive(trainer, out=None, progress: bool = False, tensorboard: bool = True,
       checkpoint_sink: ``(step, data)``: also given every full checkpoint's file bytes.
       handle_signals: turn SIGINT/SIGTERM into a checkpoint and TrainingInterrupted.
       extra_config: more top-level entries for config.json (a distributed run's options).
+      resuming: ``out`` already holds this run (a resume); otherwise a folder holding a
+        run is refused.
+      resumed_from: the checkpoint file ``state`` came from (named if the run diverges
+        before writing another).
     Returns:
       TrainResult.
     Raises:
+      RunFolderError: ``out`` holds a run (and not ``resuming``) or another process
+        writes it; ConfigError: ``out`` cannot be created; ResourceError: the run's state
+        would not fit in memory. All before anything is written.
+      RunWriteError: the folder could not be written once training had begun.
       TrainingInterrupted: SIGINT/SIGTERM arrived (a checkpoint was written first).
       TrainingDiverged: NaN or inf in the loss, Q-values or parameters.
     """
+    if out is None:
+        return _drive(trainer, None, progress, tensorboard, on_chunk, state, rows,
+                      wall_offset, checkpoint_sink, handle_signals, extra_config,
+                      resuming, resumed_from)
+    out = check_output_path(out)
+    with hold(out):
+        if state is None and not resuming and (out / "config.json").exists():
+            raise RunFolderError(f"{out}: already holds a run; choose another folder, or "
+                                 f"continue it with resume")
+        return _drive(trainer, out, progress, tensorboard, on_chunk, state, rows,
+                      wall_offset, checkpoint_sink, handle_signals, extra_config,
+                      resuming, resumed_from)
+
+
+def _drive(trainer, out, progress, tensorboard, on_chunk, state, rows, wall_offset,
+           checkpoint_sink, handle_signals, extra_config, resuming, resumed_from):
+    """``drive``, its folder (if any) held."""
     agent_config, train_config = trainer.agent_config, trainer.train_config
+    check_memory(trainer)
+    if state is None and not resuming:
+        warn_cannot_learn(agent_config, train_config)
     config = {**config_dict(algo_name(agent_config), agent_config, train_config),
               **(extra_config or {})}
     out = Path(out) if out is not None else None
@@ -135,7 +189,7 @@ def drive(trainer, out=None, progress: bool = False, tensorboard: bool = True,
     bar = ProgressBar(train_config.total_steps) if progress else None
     stop = StopRequest(handle_signals)
     saved = {"step": 0 if state is None else int(jax.device_get(trainer.view(state).step)[0]),
-             "path": None}
+             "path": None if resumed_from is None else Path(resumed_from)}
     checkpointing = out is not None or checkpoint_sink is not None
 
     def record(state, metrics):
@@ -171,14 +225,18 @@ def drive(trainer, out=None, progress: bool = False, tensorboard: bool = True,
     try:
         with bar or contextlib.nullcontext(), stop:
             state, _ = trainer.run(record, state=state)
+        view = trainer.view(state)
+        params, best_params = jax.device_get((view.agent.params, view.book.best_params))
+        result = TrainResult(agent_config, train_config, rows, params, best_params, out)
+        if out is not None:
+            write_final(out, result)
+    except OSError as error:
+        kept = f"the last checkpoint written is {saved['path']}" if saved["path"] else \
+            "no checkpoint was written"
+        raise RunWriteError(f"{os_error_message(error)}; the run stopped; {kept}") from None
     finally:
         if writer is not None:
             writer.close()
-    view = trainer.view(state)
-    params, best_params = jax.device_get((view.agent.params, view.book.best_params))
-    result = TrainResult(agent_config, train_config, rows, params, best_params, out)
-    if out is not None:
-        write_final(out, result)
     return result
 
 
@@ -189,13 +247,22 @@ def resume(run_dir: str | Path, progress: bool = False, tensorboard: bool = True
     run_dir = Path(run_dir)
     agent_config, train_config = configs_from_dict(read_config(run_dir), run_dir)
     trainer = select.make_trainer(agent_config, train_config)
-    if not trainer.resumable:
-        raise RunFolderError(f"{run_dir}: runs of the host loop cannot resume (Gymnasium "
-                             f"environment states are not saved); start a new run")
-    path = latest_checkpoint(run_dir)
-    state, header = load_state(trainer, path, f"refusing to resume {run_dir} from it")
-    return drive(trainer, run_dir, progress, tensorboard, on_chunk, state=state,
-                 rows=header["rows"], wall_offset=header["wall_s"])
+    with hold(run_dir):
+        found = checkpoint_files(run_dir)
+        if not found and not is_finished(run_dir):
+            # it stopped before its first checkpoint: start it as a fresh run would
+            return drive(trainer, run_dir, progress, tensorboard, on_chunk, resuming=True)
+        if not trainer.resumable:
+            raise RunFolderError(f"{run_dir}: runs of the host loop cannot resume (Gymnasium "
+                                 f"environment states are not saved); start a new run")
+        refusal = f"refusing to resume {run_dir} from it"
+        loaded = newest_intact(reversed(found), lambda path: load_state(trainer, path, refusal))
+        if loaded is None:
+            raise RunFolderError(f"{run_dir}: no intact checkpoint to resume from")
+        path, (state, header) = loaded
+        return drive(trainer, run_dir, progress, tensorboard, on_chunk, state=state,
+                     rows=header["rows"], wall_offset=header["wall_s"], resuming=True,
+                     resumed_from=path)
 
 
 def run_trial(agent_config, train_config, checkpoint_data: bytes | None,

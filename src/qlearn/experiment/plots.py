@@ -45,6 +45,24 @@ def steps_axis(ax) -> None:
     ax.xaxis.set_major_formatter(EngFormatter(sep=""))
 
 
+# The figure file types a path may end with (what matplotlib's Agg backend writes).
+FIGURE_TYPES = (".png", ".pdf", ".svg", ".jpg", ".jpeg", ".eps", ".ps", ".tif", ".tiff",
+                ".webp")
+
+
+def check_figure_path(path) -> Path:
+    """``path`` as a Path a figure can be written to, or a one-line ConfigError ("out")."""
+    from qlearn.errors import ConfigError
+    from qlearn.experiment.run_folder import check_output_path
+
+    path = check_output_path(path)
+    if path.suffix.lower() not in FIGURE_TYPES:
+        raise ConfigError("out", str(path), f"allowed file types: {', '.join(FIGURE_TYPES)}")
+    if path.is_dir():
+        raise ConfigError("out", str(path), "is a folder; name a figure file")
+    return path
+
+
 def learning_curves(runs: dict[str, list[dict]], out: Path, column: str = "eval_return_mean",
                     title: str | None = None) -> Path:
     """One line per run: the mean over seeds of ``column`` against env steps, with a

@@ -11,9 +11,9 @@ import jax
 import jax.numpy as jnp
 
 from qlearn.agents.registry import algo_name
-from qlearn.errors import ConfigError
+from qlearn.errors import ConfigError, RunFolderError
 from qlearn.experiment import checkpoint, plots
-from qlearn.experiment.configs import configs_from_dict
+from qlearn.experiment.configs import comparable, configs_from_dict
 from qlearn.experiment.run_folder import config_dict, read_config, read_metrics
 from qlearn.loops import select
 from qlearn.loops.train_config import TrainConfig
@@ -94,13 +94,46 @@ def is_finished(run_dir: Path) -> bool:
     return all((Path(run_dir) / path).exists() for path in CHECKPOINTS.values())
 
 
+def check_params_header(path: Path, header: dict, config: dict) -> None:
+    """Refuse (RunFolderError) a parameter file written by another run: its header's
+    configuration must be the run folder's config.json (the library version aside)."""
+    def core(data):  # what a run's parameters depend on (config.json may hold more)
+        data = comparable(data) if isinstance(data, dict) else {}
+        return {k: data.get(k) for k in ("format_version", "algo", "train", "agent")}
+
+    if header.get("kind") != "params" or core(header.get("config")) != core(config):
+        raise RunFolderError(f"{path}: written by another run (its configuration differs "
+                             f"from {Path(path).parent.parent / 'config.json'})")
+
+
+def finished_problem(run_dir: Path) -> str | None:
+    """Why a finished-looking run folder is not a sound finished run (a corrupt or
+    foreign final/best file), or None when it is."""
+    config = read_config(run_dir)
+    for which in CHECKPOINTS:
+        path = Path(run_dir) / CHECKPOINTS[which]
+        try:
+            check_params_header(path, checkpoint.read_header(path), config)
+        except RunFolderError as error:
+            return str(error)
+    return None
+
+
 def load(run_dir: str | Path) -> TrainResult:
-    """Reload a finished run: its configuration, metrics and final and best parameters."""
+    """Reload a finished run: its configuration, metrics and final and best parameters
+    (each file's checksum and configuration checked against config.json)."""
     run_dir = Path(run_dir)
-    agent_config, train_config = configs_from_dict(read_config(run_dir), run_dir)
+    config = read_config(run_dir)
+    agent_config, train_config = configs_from_dict(config, run_dir)
     trainer = select.make_trainer(agent_config, dataclasses.replace(train_config, offline=""))
     template = trainer.params_template()
-    params, best_params = (checkpoint.load(run_dir / CHECKPOINTS[which], template)[0]
-                           for which in ("final", "best"))
-    return TrainResult(agent_config, train_config, read_metrics(run_dir), params, best_params,
-                       run_dir)
+    loaded = {}
+    for which in ("final", "best"):
+        path = run_dir / CHECKPOINTS[which]
+        if not path.exists():
+            raise RunFolderError(f"{run_dir}: the run has not finished (no {path}); "
+                                 f"continue it with resume")
+        loaded[which], header = checkpoint.load(path, template)
+        check_params_header(path, header, config)
+    return TrainResult(agent_config, train_config, read_metrics(run_dir), loaded["final"],
+                       loaded["best"], run_dir)

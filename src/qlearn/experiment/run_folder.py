@@ -10,22 +10,31 @@ Layout::
       checkpoints/final.msgpack   final parameters of every seed (stacked on axis 0)
       checkpoints/best.msgpack    parameters of each seed's best greedy evaluation
       learning_curve.png  mean eval return over seeds with a min-max band
+      .lock               held (fcntl) by the one process writing the run; it names its pid
+
+Every writer of a run folder (train, resume, a sweep's trials, Ape-X) holds its lock
+(``hold``) for the life of the run, taken before anything is written; a second writer is
+refused in one line naming the holder's pid.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
+import fcntl
 import io
 import json
 import math
 import os
+import threading
 from pathlib import Path
 
 from qlearn._version import __version__
-from qlearn.errors import RunFolderError
+from qlearn.errors import ConfigError, RunFolderError
 
 FORMAT_VERSION = 1
+LOCK_NAME = ".lock"
 METRIC_COLUMNS = ("seed", "step", "eval_return_mean", "eval_return_std", "avg_max_q",
                   "train_episode_return", "loss", "epsilon", "q_estimate", "true_return",
                   "overestimation", "start_q", "start_return", "start_overestimation",
@@ -33,14 +42,100 @@ METRIC_COLUMNS = ("seed", "step", "eval_return_mean", "eval_return_std", "avg_ma
 
 
 def write_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` beside ``path`` and rename it into place (never half-written)."""
+    """Write ``data`` beside ``path`` and rename it into place (never half-written: on
+    any failure, a full or read-only disk, the temporary file is removed and the error
+    raised)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+
+
+def check_output_path(path, field: str = "out") -> Path:
+    """``path`` as a Path that a folder or file can be created at, or a one-line
+    ConfigError naming ``field``: not empty, no existing part of it a file (unless it is
+    the last), every name within the filesystem's limit, the nearest existing folder
+    writable."""
+    if path is None or str(path) == "":
+        raise ConfigError(field, "" if path is None else str(path), "must be a path (an "
+                          "empty path would write into the current folder)")
+    path = Path(path)
+    existing = path.absolute()
+    while not existing.exists():
+        existing = existing.parent
+    parent = existing if existing.is_dir() else existing.parent
+    if not existing.is_dir() and existing != path.absolute():
+        raise ConfigError(field, str(path), f"{existing} is a file, not a folder")
+    try:
+        longest = os.pathconf(parent, "PC_NAME_MAX")
+    except (OSError, ValueError):
+        longest = 255
+    for part in path.parts:
+        if len(os.fsencode(part)) > longest:
+            raise ConfigError(field, str(path), f"the name {part[:20]}... is "
+                              f"{len(os.fsencode(part))} bytes; this filesystem allows "
+                              f"{longest}")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ConfigError(field, str(path), f"{parent} is not writable")
+    return path
+
+
+_HELD: dict[str, list] = {}  # resolved run folder -> [lock file, holds]
+_HELD_LOCK = threading.Lock()
+
+
+@contextlib.contextmanager
+def hold(run_dir):
+    """Hold the run folder's lock (creating the folder) for the ``with`` block.
+
+    The lock is RUN/.lock, locked exclusively with ``fcntl.flock`` and naming this
+    process's pid; the operating system releases it when the process ends, however it
+    ends. Holding it again in the same process nests. Another process holding it is a
+    RunFolderError naming its pid.
+    """
+    run_dir = Path(run_dir)
+    if run_dir.exists() and not run_dir.is_dir():
+        raise RunFolderError(f"{run_dir}: is a file, not a run folder")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    key = str(run_dir.resolve())
+    with _HELD_LOCK:
+        held = _HELD.get(key)
+        if held is None:
+            lock_file = open(run_dir / LOCK_NAME, "a+")
+            try:
+                fcntl.flock(lock_file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                lock_file.seek(0)
+                holder = lock_file.read().strip() or "unknown"
+                lock_file.close()
+                raise RunFolderError(
+                    f"{run_dir}: in use by another qlearn process (pid {holder}); wait for "
+                    f"it to end, or stop it, or choose another folder") from None
+            lock_file.seek(0)
+            lock_file.truncate()
+            lock_file.write(f"{os.getpid()}\n")
+            lock_file.flush()
+            held = _HELD[key] = [lock_file, 0]
+        held[1] += 1
+    try:
+        yield run_dir
+    finally:
+        with _HELD_LOCK:
+            held[1] -= 1
+            if held[1] == 0:
+                del _HELD[key]
+                with contextlib.suppress(OSError):
+                    held[0].truncate(0)
+                fcntl.flock(held[0], fcntl.LOCK_UN)
+                held[0].close()
 
 
 def versioned(data: dict) -> dict:
@@ -65,12 +160,21 @@ def write_config(run_dir: Path, config: dict) -> None:
 def read_config(run_dir: Path) -> dict:
     """Read RUN/config.json; a missing or corrupt file is a one-line RunFolderError."""
     path = Path(run_dir) / "config.json"
+    if Path(run_dir).exists() and not Path(run_dir).is_dir():
+        raise RunFolderError(f"{run_dir}: is a file, not a run folder")
     try:
-        data = json.loads(path.read_text())
+        data = json.loads(path.read_bytes().decode())
     except FileNotFoundError:
         raise RunFolderError(f"{run_dir}: not a run folder (no config.json)") from None
     except json.JSONDecodeError as e:
         raise RunFolderError(f"{path}: corrupt JSON ({e.msg} at line {e.lineno})") from None
+    except UnicodeDecodeError:
+        raise RunFolderError(f"{path}: corrupt (not UTF-8 text)") from None
+    except OSError as e:
+        raise RunFolderError(f"{path}: cannot be read ({e.strerror or e})") from None
+    if not isinstance(data, dict):
+        raise RunFolderError(f"{path}: not a qlearn config (a JSON {type(data).__name__}, "
+                             f"not an object)")
     if data.get("format_version") != FORMAT_VERSION:
         raise RunFolderError(f"{path}: format_version {data.get('format_version')!r} is not "
                          f"the supported {FORMAT_VERSION}")
@@ -148,6 +252,8 @@ def read_metrics(run_dir: Path) -> list[dict]:
                     for row in reader]
     except FileNotFoundError:
         raise RunFolderError(f"{run_dir}: no metrics.csv") from None
+    except OSError as e:
+        raise RunFolderError(f"{path}: cannot be read ({e.strerror or e})") from None
     except (TypeError, ValueError) as e:
         if isinstance(e, RunFolderError):
             raise

@@ -46,8 +46,9 @@ from typing import Any
 import numpy as np
 
 from qlearn.agents.registry import ALGOS
-from qlearn.errors import ConfigError
+from qlearn.errors import ConfigError, is_int, is_number
 from qlearn.experiment.compare import value_label
+from qlearn.experiment.run_folder import LOCK_NAME
 from qlearn.loops.train_config import TrainConfig
 
 SEARCHES = ("grid", "random")
@@ -157,8 +158,8 @@ def _coerce(source: str, where: str, value, default):
             return value
         raise SpecError(source, where, value, "must be true or false")
     if isinstance(default, int):
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
+        if is_int(value):
+            return int(value)
         raise SpecError(source, where, value, "must be an integer")
     if isinstance(default, float):
         if isinstance(value, str):
@@ -166,13 +167,12 @@ def _coerce(source: str, where: str, value, default):
                 return float(value)
             except ValueError:
                 pass
-        elif isinstance(value, (int, float)) and not isinstance(value, bool):
+        elif is_number(value):
             return float(value)
         raise SpecError(source, where, value, "must be a number")
     if isinstance(default, tuple):
-        if isinstance(value, (list, tuple)) and all(
-                isinstance(v, int) and not isinstance(v, bool) for v in value):
-            return tuple(value)
+        if isinstance(value, (list, tuple)) and all(is_int(v) for v in value):
+            return tuple(int(v) for v in value)
         raise SpecError(source, where, value, "must be a list of integers, e.g. [64, 64]")
     if isinstance(value, str):
         return value
@@ -180,9 +180,9 @@ def _coerce(source: str, where: str, value, default):
 
 
 def _integer(source, field, value, minimum):
-    if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
+    if not is_int(value) or value < minimum:
         raise SpecError(source, field, value, f"must be an integer >= {minimum}")
-    return value
+    return int(value)
 
 
 def parse_spec(data, source: str = "spec") -> Spec:
@@ -381,7 +381,7 @@ def check_folder(out: Path, spec: Spec, trials: list[Trial]) -> bool:
     resources, max_retries and name) or something else."""
     path = Path(out) / "sweep.json"
     if not path.exists():
-        if Path(out).exists() and any(Path(out).iterdir()):
+        if Path(out).exists() and any(p.name != LOCK_NAME for p in Path(out).iterdir()):
             raise SpecError(spec.source, "out", str(out), "is not empty and holds no sweep; "
                             "choose another folder")
         return False

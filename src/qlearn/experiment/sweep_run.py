@@ -9,6 +9,7 @@ import contextlib
 import dataclasses
 import functools
 import json
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -16,14 +17,17 @@ import jax
 import numpy as np
 
 from qlearn.agents.registry import algo_name, config_class
-from qlearn.errors import ConfigError, TrainingDiverged, is_int, is_number, require
-from qlearn.experiment import sweep as sweeps
+from qlearn.errors import (ConfigError, QlearnWarning, TrainingDiverged, is_int, is_number,
+                           require)
+from qlearn.experiment import checkpoint, sweep as sweeps
 from qlearn.experiment.compile_cache import enable_compilation_cache
 from qlearn.experiment.configs import make_configs
-from qlearn.experiment.driver import checkpoint_files, run_trial, write_run_checkpoint
+from qlearn.experiment.driver import checkpoint_files, hold_run_folder, newest_intact, \
+    run_trial, write_run_checkpoint
 from qlearn.experiment.progress import ProgressBar
-from qlearn.experiment.results import TrainResult, is_finished, write_final
-from qlearn.experiment.run_folder import RunWriter, config_dict, read_metrics, write_atomic
+from qlearn.experiment.results import TrainResult, finished_problem, is_finished, write_final
+from qlearn.experiment.run_folder import RunWriter, check_output_path, config_dict, \
+    read_metrics, write_atomic
 
 
 @dataclass
@@ -51,10 +55,14 @@ class SweepResult:
 
 class _TrialFolder:
     """A trial's run folder, written by the driver from the trial's events
-    (``run_trial``) and final result."""
+    (``run_trial``) and final result; its lock is held (on ``locks``, an ExitStack the
+    sweep closes) from the trial's first event on."""
 
-    def __init__(self, run_dir: Path, agent_config, train_config, tensorboard: bool):
+    def __init__(self, run_dir: Path, agent_config, train_config, tensorboard: bool,
+                 locks: contextlib.ExitStack):
         self.run_dir = run_dir
+        self.locks = locks
+        self.locked = False
         self.config = config_dict(algo_name(agent_config), agent_config, train_config)
         self.keep = train_config.keep_checkpoints
         self.tensorboard = tensorboard
@@ -63,6 +71,9 @@ class _TrialFolder:
 
     def apply(self, event: tuple) -> None:
         kind = event[0]
+        if not self.locked:
+            self.locks.enter_context(hold_run_folder(self.run_dir))
+            self.locked = True
         if kind == "start":  # (again, after a retry: the rows of its checkpoint)
             self.close()
             self.writer = RunWriter(self.run_dir, self.config, self.tensorboard, event[1])
@@ -159,10 +170,41 @@ def run_sweep(spec, out: str | Path, *, backend: str = "local",
             field = error.field if error.field in ("env", "num_seeds") else \
                 f"{section}.{error.field}"
             raise sweeps.SpecError(spec.source, field, error.value, error.allowed) from None
-    out = Path(out)
-    sweeps.check_folder(out, spec, trials)
-    write_atomic(out / "sweep.json",
-                 json.dumps(sweeps.record(spec, trials), indent=2).encode())
+    out = check_output_path(out)
+    with hold_run_folder(out), contextlib.ExitStack() as locks:
+        sweeps.check_folder(out, spec, trials)
+        write_atomic(out / "sweep.json",
+                     json.dumps(sweeps.record(spec, trials), indent=2).encode())
+        return _run_trials(spec, trials, configs, out, backend, ray_address,
+                           num_cpus_per_trial, num_gpus_per_trial, max_retries, progress,
+                           tensorboard, _crash_once, locks)
+
+
+def _unfinished(run_dir: Path) -> bool:
+    """Whether a trial is still to run: not finished, or its final files are corrupt or
+    another run's (said in one line; it is then resumed from its newest checkpoint)."""
+    if not is_finished(run_dir):
+        return True
+    problem = finished_problem(run_dir)
+    if problem is not None:
+        warnings.warn(f"{problem}; running the trial again from its newest checkpoint",
+                      QlearnWarning, stacklevel=3)
+    return problem is not None
+
+
+def _intact_bytes(path: Path) -> bytes:
+    """A checkpoint file's bytes, its checksum verified (CorruptFileError otherwise)."""
+    data = path.read_bytes()
+    checkpoint.verify(path, data)
+    return data
+
+
+def _run_trials(spec, trials, configs, out, backend, ray_address, num_cpus_per_trial,
+                num_gpus_per_trial, max_retries, progress, tensorboard, _crash_once,
+                locks) -> SweepResult:
+    """``run_sweep`` once the sweep folder is checked and held."""
+    if backend == "ray":
+        from qlearn.distributed import ray_sweep
 
     runs, failed, folders, jobs, steps, starts = {}, {}, {}, [], {}, {}
     labels = {t.folder: t.label for t in trials}
@@ -170,13 +212,14 @@ def run_sweep(spec, out: str | Path, *, backend: str = "local",
         agent_config, train_config = configs[trial.label]
         run_dir = out / "runs" / trial.folder
         steps[trial.folder] = 0
-        if is_finished(run_dir):
+        if not _unfinished(run_dir):
             runs[trial.label] = read_metrics(run_dir)
             steps[trial.folder] = train_config.total_steps
             continue
-        found = checkpoint_files(run_dir)
-        data = found[-1].read_bytes() if found else None
-        folders[trial.folder] = _TrialFolder(run_dir, agent_config, train_config, tensorboard)
+        found = newest_intact(reversed(checkpoint_files(run_dir)), _intact_bytes)
+        data = found[1] if found else None
+        folders[trial.folder] = _TrialFolder(run_dir, agent_config, train_config, tensorboard,
+                                             locks)
         jobs.append((trial.folder, agent_config, train_config, data))
     total = sum(configs[t.label][1].total_steps for t in trials)
     bar = ProgressBar(total, value_label="last eval") if progress and jobs else None
