@@ -20,8 +20,11 @@ __all__ = sorted(_EXPORTS)
 
 
 def __getattr__(name: str):
-    if name not in _EXPORTS:
-        raise AttributeError(f"module 'qlearn' has no attribute {name!r}")
+    if name not in _EXPORTS:  # a submodule (qlearn.api, ...), as an eager import gave it
+        try:
+            return importlib.import_module(f"qlearn.{name}")
+        except ModuleNotFoundError:
+            raise AttributeError(f"module 'qlearn' has no attribute {name!r}") from None
     value = getattr(importlib.import_module(_EXPORTS[name]), name)
     globals()[name] = value
     return value

@@ -128,7 +128,7 @@ def check_ints(config, names, lowest: int = 1, highest: int = INT32_MAX) -> None
         require(is_int(value) and value >= lowest, name, value,
                 f"must be an integer >= {lowest}")
         require(value <= highest, name, value, f"must be an integer <= {highest} "
-                f"(counts are int32 in the compiled program)" if highest == INT32_MAX
+                f"(what the compiled program's int32 holds)" if highest == INT32_MAX
                 else f"must be an integer <= {highest}")
 
 

@@ -69,7 +69,12 @@ def check_output_path(path, field: str = "out") -> Path:
                           "empty path would write into the current folder)")
     path = Path(path)
     existing = path.absolute()
-    while not existing.exists():
+    while True:
+        try:
+            if existing.exists() or existing == existing.parent:
+                break
+        except OSError:  # a name too long to look up
+            pass
         existing = existing.parent
     parent = existing if existing.is_dir() else existing.parent
     if not existing.is_dir() and existing != path.absolute():
@@ -80,7 +85,7 @@ def check_output_path(path, field: str = "out") -> Path:
         longest = 255
     for part in path.parts:
         if len(os.fsencode(part)) > longest:
-            raise ConfigError(field, str(path), f"the name {part[:20]}... is "
+            raise ConfigError(field, f"{str(path)[:60]}...", f"the name {part[:20]}... is "
                               f"{len(os.fsencode(part))} bytes; this filesystem allows "
                               f"{longest}")
     if not os.access(parent, os.W_OK | os.X_OK):

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from qlearn.errors import TrainingDiverged, require
+from qlearn.errors import INT32_MAX, TrainingDiverged, require
 
 OVERESTIMATION_METRICS = ("q_estimate", "true_return", "overestimation", "start_q",
                           "start_return", "start_overestimation")
@@ -31,6 +31,11 @@ EVALUATION_METRICS = ("eval_return_mean", "eval_return_std", "train_episode_retu
 
 
 # ----- sizes and the chunk plan -----------------------------------------------------------
+# The most env steps one chunk runs before it returns to the driver (a chunk ends at the
+# first iteration boundary at or past a multiple of it too), so that a signal, a
+# checkpoint and the progress bar never wait for long: a chunk that neither evaluates nor
+# checkpoints changes nothing in the state but where it stops (resume stays exact).
+MAX_CHUNK_STEPS = 20_000
 @dataclass(frozen=True)
 class IterationSizes:
     """How one iteration is sized (env steps unless said otherwise).
@@ -66,6 +71,7 @@ def iteration_sizes(agent_config, num_envs: int) -> IterationSizes:
 def validate_sizes(agent_config, train_config) -> None:
     """The checks that tie the agent's counts to the run's envs; one-line ConfigError."""
     num_envs = train_config.num_envs
+    check_final_step(train_config, iteration_sizes(agent_config, num_envs).iteration_steps)
     if hasattr(agent_config, "rollout_steps"):  # on-policy (PQN): minibatches of a rollout
         size = num_envs * agent_config.rollout_steps
         require(size % agent_config.num_minibatches == 0, "num_minibatches",
@@ -81,25 +87,36 @@ def validate_sizes(agent_config, train_config) -> None:
             "train_period", period, f"must be a multiple of num_envs ({num_envs}) or divide it")
 
 
+def check_final_step(train_config, iteration_steps: int) -> None:
+    """The run's last env step (total_steps rounded up to an iteration) fits the int32
+    step counter; one-line ConfigError."""
+    last = final_step(train_config, iteration_steps)
+    require(last <= INT32_MAX, "total_steps", train_config.total_steps,
+            f"must be at most {INT32_MAX - iteration_steps + 1} (the run ends at env step "
+            f"{last}, past what the int32 step counter holds)")
+
+
 def final_step(train_config, iteration_steps: int) -> int:
     """The env step a run ends at: the first iteration boundary at or past total_steps."""
     return -(-train_config.total_steps // iteration_steps) * iteration_steps
 
 
-def chunk_plans(train_config, iteration_steps: int, step: int) -> list[tuple[int, int, bool]]:
+def chunk_plans(train_config, iteration_steps: int, step: int,
+                max_chunk_steps: int = MAX_CHUNK_STEPS) -> list[tuple[int, int, bool]]:
     """The chunks of a run from ``step`` on, as (start step, iterations, evaluate?).
 
     A chunk runs to the first iteration boundary (a multiple of ``iteration_steps``) at or
-    past the next multiple of eval_period or checkpoint_period (or total_steps); it
-    evaluates if it crossed a multiple of eval_period or ends the run. Computed on the
-    host, so a compiled loop's control flow never depends on per-seed values. The last
-    chunk ends at ``final_step``.
+    past the next multiple of eval_period, checkpoint_period or ``max_chunk_steps`` (or
+    total_steps); it evaluates if it crossed a multiple of eval_period or ends the run.
+    Computed on the host, so a compiled loop's control flow never depends on per-seed
+    values; the boundaries depend only on the step, so a run resumed at any of them
+    continues with the same chunks. The last chunk ends at ``final_step``.
     """
     c, size = train_config, iteration_steps
     plans = []
     while step < c.total_steps:
-        end = min([(step // period + 1) * period
-                   for period in (c.eval_period, c.checkpoint_period)] + [c.total_steps])
+        end = min([(step // period + 1) * period for period in (
+            c.eval_period, c.checkpoint_period, max_chunk_steps)] + [c.total_steps])
         new_step = -(-end // size) * size
         evaluate = new_step // c.eval_period > step // c.eval_period or \
             new_step >= c.total_steps

@@ -7,6 +7,8 @@ from dataclasses import dataclass
 from qlearn.errors import check_bools, check_ints, is_number, require
 
 LOOPS = ("auto", "jax_native", "host")
+# The most evaluations (and checkpoints) one run may have.
+MAX_INTERVALS = 1_000_000
 # Count fields of TrainConfig and the least value each allows.
 _COUNTS = {"num_envs": 1, "total_steps": 1, "eval_period": 1, "checkpoint_period": 1,
            "keep_checkpoints": 1, "num_eval_episodes": 1, "num_heldout_states": 1,
@@ -86,6 +88,11 @@ class TrainConfig:
                 "eval_epsilon", self.eval_epsilon, "must be in [0, 1]")
         for name, lowest in _COUNTS.items():
             check_ints(self, (name,), lowest)
+        for name in ("eval_period", "checkpoint_period"):  # the chunk plan is a host list
+            require(self.total_steps // getattr(self, name) <= MAX_INTERVALS, name,
+                    getattr(self, name), f"must be >= total_steps / {MAX_INTERVALS} "
+                    f"({-(-self.total_steps // MAX_INTERVALS)}): at most {MAX_INTERVALS} "
+                    f"{'evaluations' if name == 'eval_period' else 'checkpoints'} per run")
         check_bools(self, ("diagnose_overestimation", "terminal_on_life_loss"))
         require(isinstance(self.offline, str), "offline", self.offline,
                 'must be a file path or ""')
