@@ -160,11 +160,12 @@ def drive(trainer, out=None, progress: bool = False, tensorboard: bool = True,
       TrainingInterrupted: SIGINT/SIGTERM arrived (a checkpoint was written first).
       TrainingDiverged: NaN or inf in the loss, Q-values or parameters.
     """
+    out = None if out is None else check_output_path(out)
+    check_memory(trainer)  # before anything is allocated or written
     if out is None:
         return _drive(trainer, None, progress, tensorboard, on_chunk, state, rows,
                       wall_offset, checkpoint_sink, handle_signals, extra_config,
                       resuming, resumed_from)
-    out = check_output_path(out)
     with hold(out):
         if state is None and not resuming and (out / "config.json").exists():
             raise RunFolderError(f"{out}: already holds a run; choose another folder, or "
@@ -178,7 +179,6 @@ def _drive(trainer, out, progress, tensorboard, on_chunk, state, rows, wall_offs
            checkpoint_sink, handle_signals, extra_config, resuming, resumed_from):
     """``drive``, its folder (if any) held."""
     agent_config, train_config = trainer.agent_config, trainer.train_config
-    check_memory(trainer)
     if state is None and not resuming:
         warn_cannot_learn(agent_config, train_config)
     config = {**config_dict(algo_name(agent_config), agent_config, train_config),

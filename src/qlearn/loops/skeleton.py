@@ -102,17 +102,18 @@ def final_step(train_config, iteration_steps: int) -> int:
 
 
 def chunk_plans(train_config, iteration_steps: int, step: int,
-                max_chunk_steps: int = MAX_CHUNK_STEPS) -> list[tuple[int, int, bool]]:
+                max_chunk_steps: int | None = None) -> list[tuple[int, int, bool]]:
     """The chunks of a run from ``step`` on, as (start step, iterations, evaluate?).
 
     A chunk runs to the first iteration boundary (a multiple of ``iteration_steps``) at or
-    past the next multiple of eval_period, checkpoint_period or ``max_chunk_steps`` (or
-    total_steps); it evaluates if it crossed a multiple of eval_period or ends the run.
+    past the next multiple of eval_period, checkpoint_period or ``max_chunk_steps``
+    (default ``MAX_CHUNK_STEPS``) (or total_steps); it evaluates if it crossed a multiple of eval_period or ends the run.
     Computed on the host, so a compiled loop's control flow never depends on per-seed
     values; the boundaries depend only on the step, so a run resumed at any of them
     continues with the same chunks. The last chunk ends at ``final_step``.
     """
     c, size = train_config, iteration_steps
+    max_chunk_steps = MAX_CHUNK_STEPS if max_chunk_steps is None else max_chunk_steps
     plans = []
     while step < c.total_steps:
         end = min([(step // period + 1) * period for period in (
