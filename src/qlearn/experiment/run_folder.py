@@ -53,10 +53,17 @@ def write_atomic(path: Path, data: bytes) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as error:
         with contextlib.suppress(OSError):
             tmp.unlink()
+        if isinstance(error, OSError) and not error.filename:
+            raise named(error, path) from None
         raise
+
+
+def named(error: OSError, path) -> OSError:
+    """``error`` (a failed write, which names no file) naming ``path``."""
+    return type(error)(error.errno, error.strerror or str(error), str(path))
 
 
 def check_output_path(path, field: str = "out") -> Path:
@@ -109,6 +116,7 @@ def hold(run_dir):
     run_dir = Path(run_dir)
     if run_dir.exists() and not run_dir.is_dir():
         raise RunFolderError(f"{run_dir}: is a file, not a run folder")
+    created = not run_dir.exists()
     run_dir.mkdir(parents=True, exist_ok=True)
     key = str(run_dir.resolve())
     with _HELD_LOCK:
@@ -130,8 +138,10 @@ def hold(run_dir):
             lock_file.flush()
             held = _HELD[key] = [lock_file, 0]
         held[1] += 1
+    failed = True
     try:
         yield run_dir
+        failed = False
     finally:
         with _HELD_LOCK:
             held[1] -= 1
@@ -139,6 +149,9 @@ def hold(run_dir):
                 del _HELD[key]
                 with contextlib.suppress(OSError):
                     held[0].truncate(0)
+                    if failed and created and [p.name for p in run_dir.iterdir()] == [LOCK_NAME]:
+                        (run_dir / LOCK_NAME).unlink()  # refused before writing: leave no
+                        run_dir.rmdir()                 # empty folder behind
                 fcntl.flock(held[0], fcntl.LOCK_UN)
                 held[0].close()
 
@@ -229,10 +242,13 @@ class RunWriter:
 
     def append(self, rows: list[dict]) -> None:
         """Append rows to metrics.csv (flushed) and to the TensorBoard logs."""
-        with open(self.metrics_path, "a", newline="") as f:
-            csv.DictWriter(f, self.columns).writerows(rows)
-            f.flush()
-            os.fsync(f.fileno())
+        try:
+            with open(self.metrics_path, "a", newline="") as f:
+                csv.DictWriter(f, self.columns).writerows(rows)
+                f.flush()
+                os.fsync(f.fileno())
+        except OSError as error:
+            raise (named(error, self.metrics_path) if not error.filename else error) from None
         for row in rows if self._tb is not None else []:
             for name in self.columns[2:-1]:
                 if not math.isnan(row[name]):
