@@ -27,7 +27,6 @@ LAYERS = {
     "distributed": 4, "experiment": 4, "presets": 4,
     "api": 5,
     "cli": 6, "cli_tabular": 6,  # the package cli/ or the modules cli.py / cli_tabular.py
-    "__main__": 6,  # python -m qlearn: the command
 }
 ROOT_LAYER = 7  # the package's __init__.py
 

@@ -129,7 +129,7 @@ def test_pruning_keeps_the_newest_checkpoints_by_step_not_by_name(tmp_path):
 @pytest.mark.slow
 def test_two_trainings_started_together_into_one_folder(tmp_path):
     out = tmp_path / "run"
-    argv = [sys.executable, "-m", "qlearn", "train", *FLAGS, "--out", str(out)]
+    argv = [sys.executable, "-m", "qlearn.cli", "train", *FLAGS, "--out", str(out)]
     procs = [subprocess.Popen(argv, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL,
                               text=True) for _ in range(2)]
     results = [(proc.wait(timeout=600), proc.stderr.read()) for proc in procs]

@@ -166,7 +166,7 @@ def _loaded(pid: int, library: str) -> bool:
 @pytest.mark.skipif(not os.path.exists("/proc/self/maps"), reason="needs /proc")
 def test_ctrl_c_while_the_command_starts_is_one_line_and_exit_130(tmp_path):
     out = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "-m", "qlearn", "train", *FLAGS, "--out",
+    proc = subprocess.Popen([sys.executable, "-m", "qlearn.cli", "train", *FLAGS, "--out",
                              str(out)], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL,
                             text=True)
     deadline = time.monotonic() + 300

@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 from qlearn.cli.flags import add_config_flags, given, parse_path
-from qlearn.experiment.run_folder import check_output_path
+from qlearn.experiment.run_folder import check_output_path, hold
 from qlearn.errors import ConfigError, is_int
 
 
@@ -74,9 +74,10 @@ def _cmd_tabular(args) -> int:
     config = td.TDConfig(algo=algo, **given(args, td.TDConfig, skip=("algo",)))
     out = check_output_path(args.out or Path("runs") / (
         f"tabular-{args.env}-{args.algo}-{time.strftime('%Y%m%d-%H%M%S')}"))
-    result = tabular_run.run_tabular(args.env, args.algo, config, run, out,
-                                     evaluation=args.evaluation,
-                                     progress=not args.no_progress)
+    with hold(out):  # one writer per run folder
+        result = tabular_run.run_tabular(args.env, args.algo, config, run, out,
+                                         evaluation=args.evaluation,
+                                         progress=not args.no_progress)
     if result.policy_text is not None:
         print(result.policy_text)
     if args.algo in tabular_run.PLANNING_ALGOS:
@@ -102,7 +103,8 @@ def _cmd_gridworld(args) -> int:
                                  **given(args, tabular_run.GridworldConfig))
     out = check_output_path(args.out or Path("runs") / f"gridworld-"
                             f"{time.strftime('%Y%m%d-%H%M%S')}")
-    print(tabular_run.run_gridworld(config, out))
+    with hold(out):  # one writer per run folder
+        print(tabular_run.run_gridworld(config, out))
     print(f"\nfigures: {out / 'policy_iteration.png'}, {out / 'q_learning.png'}, "
           f"{out / 'exploration.png'}")
     return 0
