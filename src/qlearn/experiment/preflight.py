@@ -43,11 +43,15 @@ def _nbytes(tree) -> int:
 def state_bytes(trainer) -> dict[str, int]:
     """The bytes of a run's whole state by its top-level parts (replay buffer, agent:
     networks and optimiser, ...), from shapes only (nothing allocated). A loop without a
-    state template counts its parameters four times (online, target, two Adam moments)."""
+    state template counts its parameters four times (online, target, two Adam moments;
+    its replay buffer, on the host, is not counted)."""
     try:
         template = trainer.state_template()
-    except NotImplementedError:
-        return {"networks and optimiser": 4 * _nbytes(trainer.params_template())}
+    except Exception:  # NotImplementedError: a loop that cannot resume
+        try:
+            return {"networks and optimiser": 4 * _nbytes(trainer.params_template())}
+        except Exception:  # no template at all: nothing to estimate
+            return {}
     if dataclasses.is_dataclass(template):
         return {field.name: _nbytes(getattr(template, field.name))
                 for field in dataclasses.fields(template)}
