@@ -10,16 +10,19 @@ from qlearn.networks.mlp import NORMS, MLPQNetwork
 NETWORKS = ("mlp", "minatar_cnn", "nature_cnn")
 
 
-def make_network(name: str, num_actions: int, hidden_sizes: Sequence[int], norm: str = "none"):
+def make_network(name: str, num_actions: int, hidden_sizes: Sequence[int], norm: str = "none",
+                 **head):
     """The Flax module for ``name`` (one of NETWORKS). ``hidden_sizes`` is used by "mlp"
     only; the CNNs have their papers' fixed layers. ``norm`` (``NORMS``): "layer_norm"
-    for the MLP and the MinAtar CNN."""
+    for the MLP and the MinAtar CNN. ``head``: Rainbow's options of every network
+    (dueling, num_atoms, noisy; ``qlearn.networks.heads``)."""
     if name == "mlp":
-        return MLPQNetwork(num_actions=num_actions, hidden_sizes=tuple(hidden_sizes), norm=norm)
+        return MLPQNetwork(num_actions=num_actions, hidden_sizes=tuple(hidden_sizes), norm=norm,
+                           **head)
     if name == "minatar_cnn":
-        return MinAtarQNetwork(num_actions=num_actions, norm=norm)
+        return MinAtarQNetwork(num_actions=num_actions, norm=norm, **head)
     if name == "nature_cnn":
-        return NatureQNetwork(num_actions=num_actions)
+        return NatureQNetwork(num_actions=num_actions, **head)
     raise ValueError(f"unknown network {name!r}; allowed: {', '.join(NETWORKS)}")
 
 

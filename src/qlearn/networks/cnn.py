@@ -5,6 +5,7 @@ from __future__ import annotations
 import flax.linen as nn
 import jax.numpy as jnp
 
+from qlearn.networks.heads import dense, q_head
 from qlearn.networks.mlp import normalise
 
 
@@ -43,10 +44,15 @@ class MinAtarQNetwork(nn.Module):
       num_actions: size of the output.
       norm: "none", or "layer_norm" after the convolution and the dense layer, before
         their ReLUs (as PQN's MinAtar network).
+      dueling, num_atoms, noisy: Rainbow's parts (``qlearn.networks.heads.q_head``);
+        noisy makes the dense layers ``NoisyDense`` (the convolution stays plain).
     """
 
     num_actions: int
     norm: str = "none"
+    dueling: bool = False
+    num_atoms: int = 1
+    noisy: bool = False
 
     @nn.compact
     def __call__(self, obs):
@@ -54,8 +60,8 @@ class MinAtarQNetwork(nn.Module):
         x = obs.astype(jnp.float32)
         x = nn.relu(normalise(self.norm, PatchConv(16, (3, 3))(x)))
         x = x.reshape((x.shape[0], -1))
-        x = nn.relu(normalise(self.norm, nn.Dense(128)(x)))
-        return nn.Dense(self.num_actions)(x)
+        x = nn.relu(normalise(self.norm, dense(128, self.noisy)(x)))
+        return q_head(x, self.num_actions, self.dueling, self.num_atoms, self.noisy)
 
 
 class NatureQNetwork(nn.Module):
@@ -64,9 +70,13 @@ class NatureQNetwork(nn.Module):
 
     Attributes:
       num_actions: size of the output.
+      dueling, num_atoms, noisy: Rainbow's parts, as ``MinAtarQNetwork``'s.
     """
 
     num_actions: int
+    dueling: bool = False
+    num_atoms: int = 1
+    noisy: bool = False
 
     @nn.compact
     def __call__(self, obs):
@@ -77,5 +87,5 @@ class NatureQNetwork(nn.Module):
         x = nn.relu(nn.Conv(64, (4, 4), strides=(2, 2), padding="VALID")(x))
         x = nn.relu(nn.Conv(64, (3, 3), strides=(1, 1), padding="VALID")(x))
         x = x.reshape((x.shape[0], -1))
-        x = nn.relu(nn.Dense(512)(x))
-        return nn.Dense(self.num_actions)(x)
+        x = nn.relu(dense(512, self.noisy)(x))
+        return q_head(x, self.num_actions, self.dueling, self.num_atoms, self.noisy)

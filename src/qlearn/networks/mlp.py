@@ -7,6 +7,8 @@ from typing import Sequence
 import flax.linen as nn
 import jax.numpy as jnp
 
+from qlearn.networks.heads import dense, q_head
+
 NORMS = ("none", "layer_norm")
 
 
@@ -23,16 +25,22 @@ class MLPQNetwork(nn.Module):
       hidden_sizes: widths of the hidden layers.
       norm: "none", or "layer_norm": LayerNorm (Ba et al. 2016) after each hidden
         layer's affine map, before its ReLU (as PQN, Gallici et al. 2025).
+      dueling, num_atoms, noisy: Rainbow's parts (``qlearn.networks.heads.q_head``);
+        noisy makes every layer a ``NoisyDense``. With num_atoms > 1 the output is
+        [batch, num_actions, num_atoms] logits.
     """
 
     num_actions: int
     hidden_sizes: Sequence[int] = (128, 128)
     norm: str = "none"
+    dueling: bool = False
+    num_atoms: int = 1
+    noisy: bool = False
 
     @nn.compact
     def __call__(self, obs):
         """obs: [batch, *obs_shape] -> [batch, num_actions]."""
         x = jnp.reshape(obs, (obs.shape[0], -1)).astype(jnp.float32)
         for width in self.hidden_sizes:
-            x = nn.relu(normalise(self.norm, nn.Dense(width)(x)))
-        return nn.Dense(self.num_actions)(x)
+            x = nn.relu(normalise(self.norm, dense(width, self.noisy)(x)))
+        return q_head(x, self.num_actions, self.dueling, self.num_atoms, self.noisy)
