@@ -39,10 +39,14 @@ class Window:
 
     continues[k] is True when step k+1 is in the window and belongs to the same episode
     as step k (False at the last step, after ``last`` and where the data runs out).
+    Prioritised replay (``qlearn.replay.prioritized``) adds the importance ``weights``
+    [...] and the start slots ``indices`` [...]; uniform sampling leaves them None.
     """
 
     transitions: Transition
     continues: Any
+    weights: Any = None
+    indices: Any = None
 
 
 @struct.dataclass
