@@ -35,11 +35,13 @@ def traced_hyperparams(config) -> dict:
     return traced_floats(config)
 
 
-def build_agent(config, space: ActionSpace, env_label, total_updates: int = 1):
+def build_agent(config, space: ActionSpace, env_label, total_updates: int = 1,
+                total_steps: int = 1):
     """The agent (``qlearn.loops.interfaces.Agent``) of ``config`` for an env's action
     space; a one-line ConfigError naming the env when the kinds do not match (DQN and PQN
     need discrete actions, QT-Opt a bounded 1-D box). ``total_updates``: gradient steps
-    of the whole run (PQN's step-size decay)."""
+    of the whole run (PQN's step-size decay); ``total_steps``: its env steps (DQN's
+    prioritised-replay beta schedule)."""
     if isinstance(config, qt_opt.QTOptConfig):
         if space.kind == "other":
             raise ConfigError("env", env_label, "has an action space that is neither discrete "
@@ -59,4 +61,4 @@ def build_agent(config, space: ActionSpace, env_label, total_updates: int = 1):
                           f"discrete actions")
     if isinstance(config, pqn.PQNConfig):
         return pqn.PQN(config, space.num_actions, total_updates)
-    return dqn.DQN(config, space.num_actions)
+    return dqn.DQN(config, space.num_actions, total_steps)

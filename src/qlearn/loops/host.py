@@ -128,7 +128,7 @@ class HostTrainer(interfaces.Trainer):
         self.action_space = probe.action_space
         self._set_up(agent_config, train_config,
                      build_agent(agent_config, spaces.from_gymnasium(probe.action_space),
-                                 train_config.env))
+                                 train_config.env, total_steps=train_config.total_steps))
         self.action_dtype = np.asarray(self.agent.example_action()).dtype  # as replay stores
         limit = getattr(probe.spec, "max_episode_steps", None) if probe.spec else None
         probe.close()
@@ -148,6 +148,9 @@ class HostTrainer(interfaces.Trainer):
             if not isinstance(self.agent, dqn.DQN):
                 raise ConfigError("replay", replay, "frame replay stores discrete actions "
                                   "(DQN); use \"uniform\"")
+            if c.prioritized_replay:
+                raise ConfigError("prioritized_replay", True, "is not available with frame "
+                                  "replay (Atari) yet; use replay=\"uniform\"")
             return FrameReplay(self.observation_shape[0], c.batch_size, c.n_step)
         return UniformReplay(self.agent, self.train_config.num_envs)
 
@@ -158,7 +161,7 @@ class HostTrainer(interfaces.Trainer):
         return key, actions, probs
 
     def _learn_impl(self, agent_state, buffer, window, hyperparams, key, learn: bool,
-                    update_target: bool):
+                    update_target: bool, step=0):
         """Add a window, run its gradient steps (``learn``), update the target if due.
 
         ``learn`` and ``update_target`` are decided on the host from the step count, so
@@ -169,10 +172,10 @@ class HostTrainer(interfaces.Trainer):
         key, learn_key = jax.random.split(key)
         loss_sum = jnp.zeros((), jnp.float32)
         if learn:
-            agent_state, loss_sum = skeleton.gradient_steps(
-                self.agent, agent_state, hyperparams,
+            agent_state, buffer, loss_sum = skeleton.replay_gradient_steps(
+                self.agent, agent_state, buffer, hyperparams,
                 jax.random.split(learn_key, self.sizes.updates_per_iteration),
-                lambda k: self.replay.sample(buffer, k), MAX_UNROLLED_UPDATES)
+                self.replay.sample, step, MAX_UNROLLED_UPDATES)
         if update_target:
             agent_state = self.agent.update_target(agent_state, hyperparams)
         return agent_state, buffer, key, loss_sum
@@ -297,7 +300,8 @@ class HostTrainer(interfaces.Trainer):
         learn = state.step >= self.agent_config.learning_starts
         state.agent, state.buffer, state.key, loss_sum = self._learn(
             state.agent, state.buffer, window, hyperparams, state.key, learn,
-            skeleton.crossed(step_before, state.step, self.agent_config.target_update_period))
+            skeleton.crossed(step_before, state.step, self.agent_config.target_update_period),
+            state.step)
         if learn:
             state.book = skeleton.count_losses(state.book, loss_sum,
                                                self.sizes.updates_per_iteration)

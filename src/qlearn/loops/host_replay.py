@@ -9,7 +9,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from qlearn.replay import uniform
+from qlearn.replay import prioritized, uniform
 
 _TRANSITION_FIELDS = {f.name for f in dataclasses.fields(uniform.Transition)}
 
@@ -23,7 +23,8 @@ class UniformReplay:
     """``qlearn.replay.uniform`` fed a window of [steps, num_envs] rows, some invalid.
 
     Replayed through the agent's window sampler (n-step), which finds an env's next step
-    ``num_envs`` slots on: true while every row is valid (same-step autoreset).
+    ``num_envs`` slots on: true while every row is valid (same-step autoreset). With
+    the agent's ``prioritized_replay`` the buffer is ``qlearn.replay.prioritized``'s.
     """
 
     def __init__(self, agent, num_envs: int):
@@ -34,6 +35,9 @@ class UniformReplay:
                               reward=jnp.float32(0),
                               discount=jnp.float32(0), next_obs=example_obs,
                               action_prob=jnp.float32(0), last=jnp.bool_(False))
+        if getattr(self.agent.config, "prioritized_replay", False):
+            return prioritized.init(example, capacity,
+                                    (self.agent.config.n_step - 1) * self.num_envs)
         return uniform.init(example, capacity)
 
     def add_window(self, buffer, window, gamma):
@@ -42,12 +46,17 @@ class UniformReplay:
                 obs=row["obs"], action=row["action"], reward=row["reward"],
                 discount=gamma * (1.0 - row["terminated"].astype(jnp.float32)),
                 next_obs=row["next_obs"], action_prob=row["action_prob"], last=row["last"])
+            if prioritized.is_prioritized(buffer):
+                return prioritized.add_masked(buffer, transitions, row["valid"],
+                                              add_masked), None
             return add_masked(buffer, transitions, row["valid"]), None
 
         return jax.lax.scan(add_step, buffer, window)[0]
 
-    def sample(self, buffer, key):
-        return self.agent.sample(buffer, key, self.num_envs)
+    def sample(self, buffer, key, beta=None):
+        if beta is None:
+            return self.agent.sample(buffer, key, self.num_envs)
+        return self.agent.sample(buffer, key, self.num_envs, beta)
 
 
 class FrameReplay:
@@ -73,7 +82,7 @@ class FrameReplay:
 
         return jax.lax.scan(add_step, buffer, window)[0]
 
-    def sample(self, buffer, key):
+    def sample(self, buffer, key, beta=None):
         from qlearn.replay import frames
 
         batch = frames.sample(buffer, key, self.batch_size, self.stack_size, self.n_step)

@@ -31,7 +31,7 @@ from qlearn.envs import registry, spaces
 from qlearn.errors import require
 from qlearn.loops import interfaces, offline, rollout, skeleton
 from qlearn.loops.train_config import TrainConfig
-from qlearn.replay import dataset, uniform
+from qlearn.replay import dataset, prioritized, uniform
 
 
 def validate(agent_config, train_config: TrainConfig, env=None, env_params=None):
@@ -50,6 +50,8 @@ def validate(agent_config, train_config: TrainConfig, env=None, env_params=None)
     require(not run.terminal_on_life_loss, "terminal_on_life_loss", run.terminal_on_life_loss,
             "is for Atari on the host loop; must be false here")
     agent_config.validate()
+    require(not (run.offline and getattr(agent_config, "prioritized_replay", False)),
+            "prioritized_replay", True, "is for online runs; must be false with offline")
     skeleton.validate_sizes(agent_config, run)
     require(not run.offline or hasattr(agent_config, "buffer_size"), "offline", run.offline,
             f"{type(agent_config).__name__} learns from its own rollouts; offline learning "
@@ -96,7 +98,8 @@ class JaxNativeTrainer(interfaces.Trainer):
             // sizes.iteration_steps * sizes.updates_per_iteration
         self._set_up(agent_config, train_config,
                      build_agent(agent_config, spaces.from_gymnax(env, env_params),
-                                 train_config.env, total_updates), sizes)
+                                 train_config.env, total_updates, train_config.total_steps),
+                     sizes)
         # on-policy agents (PQN) learn from their own rollouts: no replay, no target
         self.on_policy = not hasattr(self.agent, "sample")
         self.offline = bool(train_config.offline)
@@ -150,8 +153,13 @@ class JaxNativeTrainer(interfaces.Trainer):
                 obs=obs[0], action=self.agent.example_action(), reward=jnp.float32(0),
                 discount=jnp.float32(0), next_obs=obs[0], action_prob=jnp.float32(0),
                 last=jnp.bool_(False))
-            buffer = (() if self.on_policy
-                      else uniform.init(example, self.agent_config.buffer_size))
+            if self.on_policy:
+                buffer = ()
+            elif getattr(self.agent_config, "prioritized_replay", False):
+                buffer = prioritized.init(example, self.agent_config.buffer_size,
+                                          (self.agent_config.n_step - 1) * self.replay_stride)
+            else:
+                buffer = uniform.init(example, self.agent_config.buffer_size)
             heldout_obs = self._collect_heldout(heldout_key)
         return JaxNativeState(
             agent=agent_state, buffer=buffer, env_state=env_state, obs=obs, key=key,
@@ -186,15 +194,23 @@ class JaxNativeTrainer(interfaces.Trainer):
 
     def _vector_step(self, hyperparams, state: JaxNativeState) -> JaxNativeState:
         state, transition = self.env_step(hyperparams, state)
-        return state.replace(buffer=uniform.add(state.buffer, transition))
+        add = prioritized.add if prioritized.is_prioritized(state.buffer) else uniform.add
+        return state.replace(buffer=add(state.buffer, transition))
+
+    def _sample(self, buffer, key, beta):
+        """A batch from replay (a prioritised one draws with importance exponent beta)."""
+        if beta is None:
+            return self.agent.sample(buffer, key, self.replay_stride)
+        return self.agent.sample(buffer, key, self.replay_stride, beta)
 
     def _learn(self, hyperparams, state: JaxNativeState) -> JaxNativeState:
         key, learn_key = jax.random.split(state.key)
         updates = self.sizes.updates_per_iteration
-        agent_state, loss_sum = skeleton.gradient_steps(
-            self.agent, state.agent, hyperparams, jax.random.split(learn_key, updates),
-            lambda k: self.agent.sample(state.buffer, k, self.replay_stride))
-        return state.replace(agent=agent_state, key=key,
+        agent_state, buffer, loss_sum = skeleton.replay_gradient_steps(
+            self.agent, state.agent, state.buffer, hyperparams,
+            jax.random.split(learn_key, updates),
+            self._sample, state.step)
+        return state.replace(agent=agent_state, key=key, buffer=buffer,
                              book=skeleton.count_losses(state.book, loss_sum, updates))
 
     def _iteration(self, hyperparams, state: JaxNativeState, step_before) -> JaxNativeState:

@@ -23,6 +23,7 @@ import numpy as np
 from flax import struct
 
 from qlearn.errors import TrainingDiverged, require
+from qlearn.replay import prioritized
 
 OVERESTIMATION_METRICS = ("q_estimate", "true_return", "overestimation", "start_q",
                           "start_return", "start_overestimation")
@@ -141,6 +142,42 @@ def gradient_steps(agent, agent_state, hyperparams, inputs, make_batch: Callable
     else:
         carry, _ = jax.lax.scan(one, carry, inputs)
     return carry
+
+
+def replay_gradient_steps(agent, agent_state, buffer, hyperparams, keys, sample: Callable,
+                          step, max_unrolled: int = 0):
+    """The gradient steps of a replay agent, one per key [U, 2]; with a prioritised
+    buffer (``qlearn.replay.prioritized``) each samples with the importance exponent of
+    env step ``step`` and writes its windows' new priorities back before the next.
+
+    Args:
+      sample: (buffer, key, beta) -> a batch (beta None for a uniform buffer).
+      max_unrolled: as ``gradient_steps``.
+    Returns:
+      (agent state, buffer, sum of the U losses); only the priorities of the buffer change.
+    """
+    if not prioritized.is_prioritized(buffer):
+        agent_state, loss_sum = gradient_steps(agent, agent_state, hyperparams, keys,
+                                               lambda k: sample(buffer, k, None), max_unrolled)
+        return agent_state, buffer, loss_sum
+    beta = agent.importance_exponent(hyperparams, step)
+
+    def one(carry, key):
+        state, tree, max_priority, loss_sum = carry
+        current = buffer.replace(tree=tree, max_priority=max_priority)
+        batch = sample(current, key, beta)
+        state, loss, priorities = agent.update_with_priorities(state, hyperparams, batch)
+        current = prioritized.update_priorities(current, batch.indices, priorities)
+        return (state, current.tree, current.max_priority, loss_sum + loss), None
+
+    carry = (agent_state, buffer.tree, buffer.max_priority, jnp.zeros((), jnp.float32))
+    if keys.shape[0] <= max_unrolled:
+        for i in range(keys.shape[0]):
+            carry, _ = one(carry, keys[i])
+    else:
+        carry, _ = jax.lax.scan(one, carry, keys)
+    agent_state, tree, max_priority, loss_sum = carry
+    return agent_state, buffer.replace(tree=tree, max_priority=max_priority), loss_sum
 
 
 # ----- what is kept between evaluations ---------------------------------------------------
