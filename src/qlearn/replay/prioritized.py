@@ -66,10 +66,13 @@ def tree_set(tree: SumTree, index, values) -> SumTree:
 
     Duplicate indices take one of their values; indices >= the tree's leaves are
     dropped."""
-    node = jnp.asarray(index, jnp.int32) + tree.num_leaves
+    size = tree.nodes.shape[0]
+    index = jnp.asarray(index, jnp.int32)
+    kept = (index >= 0) & (index < tree.num_leaves)
+    node = jnp.where(kept, index + tree.num_leaves, size)
     nodes = tree.nodes.at[node].set(jnp.asarray(values, jnp.float32), mode="drop")
     for _ in range(tree.depth):
-        node = node // 2
+        node = jnp.where(kept, node // 2, size)  # a dropped index stays out of range
         nodes = nodes.at[node].set(nodes[2 * node] + nodes[2 * node + 1], mode="drop")
     return SumTree(nodes)
 
