@@ -286,6 +286,7 @@ ALL_PARTS = dict(dueling=True, prioritized_replay=True, distributional=True, noi
 
 
 @pytest.mark.edge
+@pytest.mark.slow
 def test_all_parts_vmapped_seeds_differ_and_resume_is_exact(tmp_path):
     config = DQNConfig(hidden_sizes=(16,), batch_size=16, buffer_size=1_024,
                        learning_starts=256, **ALL_PARTS)
@@ -305,3 +306,42 @@ def test_all_parts_learn_cartpole():
                           eval_period=10_000, num_eval_episodes=10)
     final = [row["eval_return_mean"] for row in result.metrics if row["step"] >= 50_000]
     assert min(final) >= 150, final
+
+
+@pytest.mark.unit
+@pytest.mark.parametrize("name", ["rainbow", "rainbow-minatar"])
+def test_rainbow_presets_turn_every_part_on_and_validate(name):
+    from qlearn import presets
+
+    agent_options, _ = presets.resolve(name, {}, {})
+    config = DQNConfig(**agent_options)
+    config.validate()
+    assert config.n_step == 3 and config.num_atoms == 51 and config.priority_exponent == 0.5
+    assert config.dueling and config.prioritized_replay and config.distributional
+    assert config.noisy_nets and config.double_q and config.noisy_sigma0 == 0.5
+    assert config.epsilon_start == config.epsilon_end == 0.0
+    if name == "rainbow":  # Hessel et al. (2018), Table 1, in agent steps
+        assert (config.learning_rate, config.adam_eps) == (6.25e-5, 1.5e-4)
+        assert (config.v_min, config.v_max) == (-10.0, 10.0)
+        assert (config.importance_exponent_start, config.importance_exponent_end) == (0.4, 1.0)
+        assert config.target_update_period == 8_000 and config.learning_starts == 20_000
+
+
+@pytest.mark.edge
+def test_host_loop_learns_with_every_part_and_reprioritises():
+    from qlearn.loops import host
+    from qlearn.loops.train_config import TrainConfig
+
+    config = DQNConfig(hidden_sizes=(16,), batch_size=16, buffer_size=512, learning_starts=64,
+                       train_period=4, **ALL_PARTS)
+    run = TrainConfig(env="CartPole-v1", loop="host", num_envs=4, total_steps=192,
+                      eval_period=192, num_eval_episodes=1, num_heldout_states=8)
+    trainer = host.make_trainer(config, run)
+    try:
+        state, history = trainer.run()
+    finally:
+        trainer.close()
+    assert bool(history[-1]["finite"][0])
+    leaves = np.asarray(state.buffer.tree.leaves())[:192]
+    # windows whose last steps are written hold a priority; updated ones differ from 1
+    assert (leaves > 0).sum() == 192 - 2 * 4 and len(np.unique(leaves[leaves > 0])) > 1

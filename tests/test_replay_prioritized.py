@@ -26,9 +26,10 @@ def _batch(values, last=None):
 
 
 def _check_sums(tree):
-    nodes = np.asarray(tree.nodes, np.float64)
-    for k in range(1, tree.num_leaves):
-        assert nodes[k] == pytest.approx(nodes[2 * k] + nodes[2 * k + 1], rel=1e-5, abs=1e-6)
+    for level in range(tree.depth):
+        above = np.asarray(tree.levels[level], np.float64)
+        below = np.asarray(tree.levels[level + 1], np.float64)
+        np.testing.assert_allclose(above, below[0::2] + below[1::2], rtol=1e-5, atol=1e-6)
 
 
 @pytest.mark.unit
@@ -154,3 +155,31 @@ def test_empty_tree_falls_back_to_uniform_draws_with_unit_weights():
     index, weights = prioritized.sample_indices(buffer, jax.random.PRNGKey(0), 32, 0.4)
     assert set(np.asarray(index)) <= {0, 1}
     np.testing.assert_array_equal(weights, 1.0)
+
+
+@pytest.mark.edge
+def test_frame_replay_priorities_follow_sampleable_slots():
+    from qlearn.replay import prioritized_frames
+
+    buffer = prioritized_frames.init((2, 2), 8, 1)
+    one = lambda x, dtype=jnp.float32: jnp.asarray([x], dtype)
+    for t, (first, end) in enumerate([(True, False), (False, False), (False, True),
+                                      (True, False)]):
+        frame = jnp.full((1, 2, 2), t, jnp.uint8)
+        buffer = prioritized_frames.add(
+            buffer, frame, one(first, bool), one(0, jnp.int32), one(float(t)), one(0.9),
+            one(1.0), one(end, bool), one(end, bool), frame + 100, one(True, bool))
+    # slots: 0, 1 (next written), 2 (episode end: next is the extra slot 3), 3 extra, 4 newest
+    np.testing.assert_array_equal(buffer.tree.leaves()[:8], [1, 1, 1, 0, 0, 0, 0, 0])
+    transitions, continues, index, weights = prioritized_frames.sample(
+        buffer, jax.random.PRNGKey(0), 64, 2, 1, 1.0)
+    assert set(np.asarray(index)) == {0, 1, 2}
+    np.testing.assert_array_equal(transitions["reward"][:, 0], index)
+    np.testing.assert_array_equal(weights, 1.0)  # equal priorities
+    at_end = np.asarray(index) == 2
+    np.testing.assert_array_equal(transitions["next_obs"][at_end][0, 0, -1], 102)
+    buffer = prioritized.update_priorities(buffer, jnp.array([1]), jnp.array([8.0]))
+    _, _, index, weights = prioritized_frames.sample(buffer, jax.random.PRNGKey(1), 64, 2, 1,
+                                                     1.0)
+    # P = (0.1, 0.8, 0.1): weights (3 P)^-1 / max -> 1 for slots 0 and 2, 1/8 for slot 1
+    np.testing.assert_allclose(weights, np.where(np.asarray(index) == 1, 0.125, 1.0), rtol=1e-5)

@@ -64,6 +64,59 @@ PRESETS: dict[str, dict[str, dict]] = {
                       checkpoint_period=20_000, num_eval_episodes=2,
                       num_heldout_states=256, eval_epsilon=0.05),
     },
+    # Hessel et al. (2018), Rainbow, Table 1, in agent steps (4 frames each): n = 3,
+    # Adam lr 6.25e-5 and epsilon 1.5e-4, proportional prioritised replay with alpha 0.5
+    # and beta 0.4 -> 1 (annealed over the run), C51 with 51 atoms on [-10, 10], noisy
+    # nets with sigma0 0.5 and no epsilon-greedy exploration (epsilon 0), a target copy
+    # every 32k frames (8k steps), learning from 80k frames (20k steps); dueling and
+    # Double DQN on. The rest is the Nature DQN's (batch 32, replay 1M, an update every 4
+    # steps, 50M steps). Table 1 gives no gradient clipping, so none here. Evaluation
+    # epsilon 0.001 is Dopamine's Rainbow setting (Castro et al. 2018). Frame replay
+    # (Atari on the host loop) does not take prioritised replay yet: run this preset with
+    # replay="uniform", or wait for frames.py to gain priorities.
+    "rainbow": {
+        "agent": dict(network="nature_cnn", batch_size=32, buffer_size=1_000_000,
+                      learning_rate=6.25e-5, adam_eps=1.5e-4, gamma=0.99,
+                      target_update_period=8_000, tau=1.0, train_period=4,
+                      num_gradient_steps=1, learning_starts=20_000, epsilon_start=0.0,
+                      epsilon_end=0.0, epsilon_schedule="constant",
+                      exploration="epsilon_greedy_mixture", max_grad_norm=float("inf"),
+                      double_q=True, n_step=3, multi_step_correction="none", dueling=True,
+                      prioritized_replay=True, priority_exponent=0.5,
+                      importance_exponent_start=0.4, importance_exponent_end=1.0,
+                      distributional=True, num_atoms=51, v_min=-10.0, v_max=10.0,
+                      noisy_nets=True, noisy_sigma0=0.5),
+        "train": dict(num_envs=4, total_steps=50_000_000, eval_period=250_000,
+                      checkpoint_period=1_000_000, num_eval_episodes=10,
+                      num_heldout_states=512, eval_epsilon=0.001),
+    },
+    # Obando-Ceron & Castro (2021), "Revisiting Rainbow", MinAtar (their
+    # Configs/rainbow_*.gin on Dopamine): gamma 0.99, n = 3, replay start 1000, an update
+    # every 4 steps, target copy every 1000 steps, Adam lr 1e-4 with epsilon 3.125e-4,
+    # prioritised replay of capacity 100k, batch 32, 51 atoms with vmax 100 (Dopamine's
+    # support is [-vmax, vmax]), 10 iterations of 1M steps (10M frames). Priorities and
+    # weights as Dopamine's: p = sqrt(loss) (alpha 0.5), weights 1/sqrt(P) normalised by
+    # the batch maximum (beta 0.5, fixed). Their full Rainbow turns on noisy nets,
+    # dueling and Double DQN (the gin files' off switches are for the ablations); with
+    # noisy nets epsilon is 0. No gradient clipping (Dopamine's Adam). Sticky actions
+    # p = 0.1 (MinAtar's default). Differences: their MinAtar network has no 128-unit
+    # dense layer (the convolution feeds the head); qlearn's minatar_cnn has it.
+    "rainbow-minatar": {
+        "agent": dict(network="minatar_cnn", batch_size=32, buffer_size=100_000,
+                      learning_rate=1e-4, adam_eps=3.125e-4, gamma=0.99,
+                      target_update_period=1_000, tau=1.0, train_period=4,
+                      num_gradient_steps=1, learning_starts=1_000, epsilon_start=0.0,
+                      epsilon_end=0.0, epsilon_schedule="constant",
+                      exploration="epsilon_greedy_mixture", max_grad_norm=float("inf"),
+                      double_q=True, n_step=3, multi_step_correction="none", dueling=True,
+                      prioritized_replay=True, priority_exponent=0.5,
+                      importance_exponent_start=0.5, importance_exponent_end=0.5,
+                      distributional=True, num_atoms=51, v_min=-100.0, v_max=100.0,
+                      noisy_nets=True, noisy_sigma0=0.5),
+        "train": dict(num_envs=1, total_steps=10_000_000, eval_period=100_000,
+                      checkpoint_period=500_000, num_eval_episodes=10,
+                      repeat_action_probability=0.1),
+    },
 }
 
 

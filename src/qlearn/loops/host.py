@@ -148,10 +148,8 @@ class HostTrainer(interfaces.Trainer):
             if not isinstance(self.agent, dqn.DQN):
                 raise ConfigError("replay", replay, "frame replay stores discrete actions "
                                   "(DQN); use \"uniform\"")
-            if c.prioritized_replay:
-                raise ConfigError("prioritized_replay", True, "is not available with frame "
-                                  "replay (Atari) yet; use replay=\"uniform\"")
-            return FrameReplay(self.observation_shape[0], c.batch_size, c.n_step)
+            return FrameReplay(self.observation_shape[0], c.batch_size, c.n_step,
+                               c.prioritized_replay)
         return UniformReplay(self.agent, self.train_config.num_envs)
 
     # ----- compiled pieces ---------------------------------------------------------------

@@ -63,33 +63,43 @@ class FrameReplay:
     """``qlearn.replay.frames`` (each frame stored once, stacks rebuilt when sampled) fed
     the same windows; for observations [stack, height, width] uint8 (Atari)."""
 
-    def __init__(self, stack_size: int, batch_size: int, n_step: int):
+    def __init__(self, stack_size: int, batch_size: int, n_step: int,
+                 prioritized_replay: bool = False):
         self.stack_size, self.batch_size, self.n_step = stack_size, batch_size, n_step
+        self.prioritized_replay = prioritized_replay  # qlearn.replay.prioritized_frames
+
+    def _module(self):
+        from qlearn.replay import frames, prioritized_frames
+
+        return prioritized_frames if self.prioritized_replay else frames
 
     def init(self, example_obs, capacity: int, num_envs: int):
-        from qlearn.replay import frames
-
-        return frames.init(example_obs.shape[1:], capacity, num_envs)
+        return self._module().init(example_obs.shape[1:], capacity, num_envs)
 
     def add_window(self, buffer, window, gamma):
-        from qlearn.replay import frames
+        module = self._module()
 
         def add_step(buffer, row):
             discount = gamma * (1.0 - row["terminated"].astype(jnp.float32))
-            return frames.add(buffer, row["obs"][:, -1], row["first"], row["action"],
+            return module.add(buffer, row["obs"][:, -1], row["first"], row["action"],
                               row["reward"], discount, row["action_prob"], row["last"],
                               row["episode_end"], row["next_obs"][:, -1], row["valid"]), None
 
         return jax.lax.scan(add_step, buffer, window)[0]
 
     def sample(self, buffer, key, beta=None):
-        from qlearn.replay import frames
-
-        batch = frames.sample(buffer, key, self.batch_size, self.stack_size, self.n_step)
+        if self.prioritized_replay:
+            batch = self._module().sample(buffer, key, self.batch_size, self.stack_size,
+                                          self.n_step, beta)
+        else:
+            batch = self._module().sample(buffer, key, self.batch_size, self.stack_size,
+                                          self.n_step)
         # Without the barrier XLA fuses the frame gather into the first convolution and
         # runs it about 2x slower.
-        transitions, continues = jax.lax.optimization_barrier(batch)
-        return uniform.Window(transition(**transitions), continues)
+        transitions, continues, *drawn = jax.lax.optimization_barrier(batch)
+        indices, weights = drawn if drawn else (None, None)
+        return uniform.Window(transition(**transitions), continues, weights=weights,
+                              indices=indices)
 
 
 def add_masked(buffer: uniform.ReplayBuffer, batch, valid) -> uniform.ReplayBuffer:

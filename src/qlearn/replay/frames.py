@@ -141,10 +141,26 @@ def sample(buffer: FrameBuffer, key, batch_size: int, stack_size: int, length: i
     env = jax.random.randint(env_key, (batch_size, NUM_DRAWS), 0, num_envs)
     offset = jax.random.randint(offset_key, (batch_size, NUM_DRAWS), 0,
                                 jnp.maximum(buffer.size[env], 1))
+    env, slot, offset = pick_sampleable(buffer, env, offset, stack_size)
+    return gather(buffer, env, slot, offset, stack_size, length)
+
+
+def pick_sampleable(buffer: FrameBuffer, env, offset, stack_size: int):
+    """Of candidates (env, offset) [batch, draws], the first sampleable one of each row
+    (the last draw if none is). Returns (env, slot, offset) [batch]."""
+    draws = env.shape[1]
     ok, slot = _sampleable(buffer, env, offset, stack_size)
-    pick = jnp.where(ok.any(axis=1), jnp.argmax(ok, axis=1), NUM_DRAWS - 1)
+    pick = jnp.where(ok.any(axis=1), jnp.argmax(ok, axis=1), draws - 1)
     choose = lambda x: jnp.take_along_axis(x, pick[:, None], axis=1)[:, 0]
-    env, slot, offset = choose(env), choose(slot), choose(offset)
+    return choose(env), choose(slot), choose(offset)
+
+
+def gather(buffer: FrameBuffer, env, slot, offset, stack_size: int, length: int):
+    """The windows of ``length`` transitions starting at (env, slot) [batch] (``offset``:
+    the slot's place after the oldest written one); returns ``sample``'s
+    (transitions, continues)."""
+    batch_size = env.shape[0]
+    slots = buffer.num_slots
     steps = jnp.arange(length)
     env_k = jnp.broadcast_to(env[:, None], (batch_size, length))
     slot_k = (slot[:, None] + steps[None, :]) % slots
