@@ -183,3 +183,31 @@ def test_frame_replay_priorities_follow_sampleable_slots():
                                                      1.0)
     # P = (0.1, 0.8, 0.1): weights (3 P)^-1 / max -> 1 for slots 0 and 2, 1/8 for slot 1
     np.testing.assert_allclose(weights, np.where(np.asarray(index) == 1, 0.125, 1.0), rtol=1e-5)
+
+
+@pytest.mark.edge
+def test_host_frame_replay_learns_with_priorities_across_wraparound():
+    import qlearn
+    from qlearn.loops import host
+    from test_frame_replay import _factory
+
+    agent = qlearn.DQNConfig(hidden_sizes=(8,), buffer_size=40, batch_size=4, learning_starts=20,
+                             train_period=2, gamma=0.9, n_step=2, prioritized_replay=True)
+    train = qlearn.TrainConfig(env="Pattern", loop="host", num_envs=2, total_steps=120,
+                               eval_period=120, num_eval_episodes=1, num_heldout_states=4)
+    trainer = host.make_trainer(agent, train, env=_factory, replay="frames")
+    try:
+        state, history = trainer.run()
+    finally:
+        trainer.close()
+    assert bool(history[-1]["finite"][0])
+    buffer = state.buffer
+    store = buffer.frames
+    slots = store.num_slots
+    leaves = np.asarray(buffer.tree.leaves())[: 2 * slots].reshape(2, slots)
+    starts = np.asarray(store.starts)
+    newest = (np.asarray(store.position) - 1) % slots
+    for env in range(2):
+        for slot in np.flatnonzero(leaves[env] > 0):
+            assert starts[env, slot] and slot != newest[env]  # a transition, next written
+    assert len(np.unique(leaves[leaves > 0])) > 1  # updated after learning
