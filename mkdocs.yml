@@ -101,6 +101,7 @@ nav:
       - Tabular and DP: guide/tabular.md
       - Diagnostics: guide/diagnostics.md
       - N-step returns: guide/multistep.md
+      - Rainbow: guide/rainbow.md
       - Code layout: guide/layout.md
   - Benchmarks: benchmarks.md
   - API reference:
