@@ -328,6 +328,7 @@ def test_rainbow_presets_turn_every_part_on_and_validate(name):
 
 
 @pytest.mark.edge
+@pytest.mark.slow
 def test_host_loop_learns_with_every_part_and_reprioritises():
     from qlearn.loops import host
     from qlearn.loops.train_config import TrainConfig

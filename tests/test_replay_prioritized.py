@@ -186,6 +186,7 @@ def test_frame_replay_priorities_follow_sampleable_slots():
 
 
 @pytest.mark.edge
+@pytest.mark.slow
 def test_host_frame_replay_learns_with_priorities_across_wraparound():
     import qlearn
     from qlearn.loops import host
