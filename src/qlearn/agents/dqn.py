@@ -20,13 +20,14 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
+from qlearn.agents import optimizers
 from qlearn.agents.checks import check_replay_agent
 from qlearn.core.hyperparams import traced_floats
 from qlearn.core import distributional as categorical
 from qlearn.core import exploration, losses, multistep, schedules, targets
 from qlearn.errors import (check_bools, check_choices, check_ints, check_positive,
                            check_unit_interval, is_number, require)
-from qlearn.networks.catalog import NETWORKS, make_network
+from qlearn.networks.catalog import NETWORKS, check_norm, make_network
 from qlearn.networks.heads import NOISE_STREAM, scale_noise_init
 from qlearn.replay import prioritized, uniform
 
@@ -42,9 +43,13 @@ class DQNConfig:
 
     Attributes:
       hidden_sizes: widths of the MLP's hidden layers.
+      norm: "none" or "layer_norm" (LayerNorm after each hidden affine map of the MLP
+        or the MinAtar CNN, as PQN's network).
       network: "mlp" (hidden_sizes, on flattened observations), "minatar_cnn" (Young &
         Tian 2019) or "nature_cnn" (Mnih et al. 2015); see ``qlearn.networks.catalog``.
       learning_rate: Adam step size (> 0).
+      learning_rate_decay: decay the step size linearly to 0 over the run's gradient
+        steps (the run's length is fixed when it starts; a longer run is a new run).
       adam_eps: Adam's epsilon (> 0).
       gamma: discount factor in [0, 1].
       batch_size: transitions per gradient step (>= 1).
@@ -105,7 +110,9 @@ class DQNConfig:
 
     hidden_sizes: tuple[int, ...] = (120, 84)
     network: str = "mlp"
+    norm: str = "none"
     learning_rate: float = 1e-2
+    learning_rate_decay: bool = False
     adam_eps: float = 1e-8
     gamma: float = 0.99
     batch_size: int = 128
@@ -146,8 +153,10 @@ class DQNConfig:
         check_replay_agent(self)
         check_ints(self, ("n_step",))
         check_ints(self, ("num_atoms",), lowest=2)
-        check_bools(self, ("double_q", "dueling", "prioritized_replay", "distributional",
-                           "noisy_nets"))
+        check_bools(self, ("double_q", "learning_rate_decay", "dueling", "prioritized_replay",
+                           "distributional", "noisy_nets"))
+        problem = check_norm(self.network, self.norm)
+        require(problem is None, "norm", self.norm, problem or "")
         check_positive(self, ("temperature", "noisy_sigma0"))
         check_unit_interval(self, ("td_lambda", "target_epsilon", "importance_exponent_start",
                                    "importance_exponent_end"))
@@ -178,41 +187,40 @@ class DQNState:
     noise_key: Any = None  # noisy_nets: the key of the learner's noise, split per update
 
 
-def _optimizer(hyperparams) -> optax.GradientTransformation:
-    """Global-norm clipping, then Adam; the step size is applied as a traced scale."""
-    return optax.chain(
-        optax.clip_by_global_norm(hyperparams["max_grad_norm"]),
-        optax.scale_by_adam(eps=hyperparams["adam_eps"]),
-        optax.scale(-hyperparams["learning_rate"]),
-    )
-
-
 class DQN:
     """DQN's pure functions for a given config and number of actions.
 
-    ``total_steps``: env steps of the run, over which the importance exponent beta of
+    ``total_updates``: gradient steps of the run (the step-size decay's length);
+    ``total_steps``: its env steps, over which the importance exponent beta of
     prioritised replay is annealed (a loop that does not say ends it at once, at
     importance_exponent_end)."""
 
-    def __init__(self, config: DQNConfig, num_actions: int, total_steps: int = 1):
+    def __init__(self, config: DQNConfig, num_actions: int, total_updates: int = 1,
+                 total_steps: int = 1):
         self.config = config
         self.num_actions = num_actions
+        self.total_updates = total_updates  # the step-size decay's length
         self.total_steps = max(1, int(total_steps))
         self.num_atoms = config.num_atoms if config.distributional else 1
         self.prioritized = config.prioritized_replay
         self.network = make_network(config.network, num_actions, config.hidden_sizes,
-                                    dueling=config.dueling, num_atoms=self.num_atoms,
-                                    noisy=config.noisy_nets)
+                                    config.norm, dueling=config.dueling,
+                                    num_atoms=self.num_atoms, noisy=config.noisy_nets)
+
+    def optimizer(self, hyperparams) -> optax.GradientTransformation:
+        """Clipping, Adam and the (constant or linearly decaying) traced step size."""
+        return optimizers.make(hyperparams, "adam", self.config.learning_rate_decay,
+                               self.total_updates)
 
     def init(self, key, example_obs, hyperparams) -> DQNState:
         """Fresh parameters (target = online) and optimiser state. example_obs: one obs."""
         if not self.config.noisy_nets:
             params = self.network.init(key, jnp.asarray(example_obs)[None])
-            return DQNState(params, params, _optimizer(hyperparams).init(params))
+            return DQNState(params, params, self.optimizer(hyperparams).init(params))
         key, noise_key = jax.random.split(key)
         params = scale_noise_init(self.network.init(key, jnp.asarray(example_obs)[None]),
                                   hyperparams["noisy_sigma0"])
-        return DQNState(params, params, _optimizer(hyperparams).init(params), noise_key)
+        return DQNState(params, params, self.optimizer(hyperparams).init(params), noise_key)
 
     def outputs(self, params, obs, noise_key=None):
         """The network's output for obs [batch, ...]: Q-values [batch, num_actions], or
@@ -358,7 +366,8 @@ class DQN:
         (loss, errors), grads = jax.value_and_grad(self.loss, has_aux=True)(
             state.params, state.target_params, hyperparams, batch, tuple(keys)
         )
-        updates, opt_state = _optimizer(hyperparams).update(grads, state.opt_state, state.params)
+        updates, opt_state = self.optimizer(hyperparams).update(grads, state.opt_state,
+                                                                state.params)
         params = optax.apply_updates(state.params, updates)
         new_state = DQNState(params, state.target_params, opt_state, noise_key)
         priorities = prioritized.priority(jax.lax.stop_gradient(errors),

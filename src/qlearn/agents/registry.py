@@ -40,8 +40,8 @@ def build_agent(config, space: ActionSpace, env_label, total_updates: int = 1,
     """The agent (``qlearn.loops.interfaces.Agent``) of ``config`` for an env's action
     space; a one-line ConfigError naming the env when the kinds do not match (DQN and PQN
     need discrete actions, QT-Opt a bounded 1-D box). ``total_updates``: gradient steps
-    of the whole run (PQN's step-size decay); ``total_steps``: its env steps (DQN's
-    prioritised-replay beta schedule)."""
+    of the whole run (the length of the step-size decay of PQN and DQN); ``total_steps``:
+    its env steps (DQN's prioritised-replay beta schedule)."""
     if isinstance(config, qt_opt.QTOptConfig):
         if space.kind == "other":
             raise ConfigError("env", env_label, "has an action space that is neither discrete "
@@ -61,4 +61,4 @@ def build_agent(config, space: ActionSpace, env_label, total_updates: int = 1,
                           f"discrete actions")
     if isinstance(config, pqn.PQNConfig):
         return pqn.PQN(config, space.num_actions, total_updates)
-    return dqn.DQN(config, space.num_actions, total_steps)
+    return dqn.DQN(config, space.num_actions, total_updates, total_steps)
