@@ -6,7 +6,7 @@
 For each capacity and batch size, times (after compiling) one jitted call of: uniform
 window sampling (``uniform.sample_windows``), prioritised sampling
 (``prioritized.sample_windows``: stratified sum-tree descents and importance weights),
-a priority update of the batch (``prioritized.update_priorities``) and an add of 4
+a priority update of the batch (its sum-tree write, ``prioritized.tree_set``) and an add of 4
 transitions to each buffer (adds and updates timed 100 to a call, so a call's copy of the
 buffer is shared by 100). MinAtar-sized observations (10x10x4 float32). Prints one
 JSON line per case, with microseconds per call and the ratio prioritised / uniform.
@@ -65,8 +65,9 @@ def main() -> None:
                 return jax.jit(lambda b, *a: jax.lax.fori_loop(
                     0, inner, lambda i, b: step(b, i, *a), b))
 
-            update_p = loop(lambda b, i, idx, p: prioritized.update_priorities(
-                b, (idx + i) % capacity, p))
+            # the gradient steps carry only the tree through their scan, as here
+            update_p = loop(lambda tree, i, idx, p: prioritized.tree_set(
+                tree, (idx + i) % capacity, p))
             add_u = loop(lambda b, i, t: uniform.add(b, t))
             add_p = loop(lambda b, i, t: prioritized.add(b, t))
             indices = jnp.arange(batch_size) * 7 % capacity
@@ -74,7 +75,7 @@ def main() -> None:
             times = {
                 "uniform_sample_us": _time(sample_u, uniform_buffer, key, repeats=args.repeats),
                 "prioritized_sample_us": _time(sample_p, per, key, repeats=args.repeats),
-                "prioritized_update_us": _time(update_p, per, indices, priorities,
+                "prioritized_update_us": _time(update_p, per.tree, indices, priorities,
                                                repeats=args.repeats) / inner,
                 "uniform_add_us": _time(add_u, uniform_buffer, batch4,
                                         repeats=args.repeats) / inner,
