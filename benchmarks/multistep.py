@@ -118,7 +118,9 @@ def main() -> None:
                   flush=True)
         (folder / "metrics.json").write_text(json.dumps(runs))  # to redraw the figure
         print(write_table(summarise(runs), folder), flush=True)
-        figure_return_and_q(runs, folder / "curves.png")
+        figure_return_and_q(runs, folder / "curves.png",
+                            legend_title=f"{env}, {total_steps // 1000}k env steps: n-step "
+                            f"target, correction (lambda {args.td_lambda:g})")
 
 
 if __name__ == "__main__":

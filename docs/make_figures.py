@@ -25,7 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-OUT = Path(__file__).resolve().parent / "figures" / "tutorial"
+BENCHMARK_OUT = Path(__file__).resolve().parent / "figures"
+OUT = BENCHMARK_OUT / "tutorial"
 
 
 def _pyplot():
@@ -247,25 +248,59 @@ def qt_opt():
                     title="QT-Opt on Pendulum-v1 (JAX-native), 20k env steps")
 
 
+def _figure4(env: str, config, label: str, out: str, **options) -> None:
+    """One DQN configuration on ``env``, 5 vmapped seeds: Figure 4's two panels."""
+    from qlearn.experiment.compare import figure_return_and_q
+
+    runs = _train_runs({label: config}, env, seeds=5, **options)
+    figure_return_and_q(runs, BENCHMARK_OUT / out,
+                        legend_title=f"{env}, {options['total_steps'] // 1000}k env steps")
+
+
+def figure4_cartpole():
+    """Benchmarks page: Mnih et al. (2013) Figure 4 at CPU scale, DQN with the defaults
+    on CartPole-v1, 5 seeds, 100k env steps (greedy evaluation every 2k)."""
+    import qlearn
+
+    _figure4("CartPole-v1", qlearn.DQNConfig(), "DQN, defaults", "figure4_cartpole.png",
+             total_steps=100_000, eval_period=2_000)
+
+
+def figure4_minatar():
+    """Benchmarks page: Figure 4 on Breakout-MinAtar, an MLP on the 10x10x4 frames
+    (buffer 100k, epsilon over 100k steps, lr 1e-3), 5 seeds, 400k env steps."""
+    import qlearn
+
+    config = qlearn.DQNConfig(buffer_size=100_000, epsilon_decay_steps=100_000,
+                              learning_rate=1e-3)
+    _figure4("Breakout-MinAtar", config, "DQN (MLP), lr 1e-3, buffer 100k",
+             "figure4_breakout_minatar.png", total_steps=400_000, eval_period=10_000)
+
+
 FIGURES = {f.__name__: f for f in (gridworld, exploration, dqn, double_dqn, n_step,
                                    observations, cem, qt_opt)}
+# the Benchmarks page's figures (docs/figures/), longer runs: only when named
+BENCHMARK_FIGURES = {f.__name__: f for f in (figure4_cartpole, figure4_minatar)}
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("names", nargs="*", help=f"figures (default all): {', '.join(FIGURES)}")
+    every = {**FIGURES, **BENCHMARK_FIGURES}
+    parser.add_argument("names", nargs="*",
+                        help=f"figures (default: the tutorial's, {', '.join(FIGURES)}; "
+                        f"benchmark figures when named: {', '.join(BENCHMARK_FIGURES)})")
     parser.add_argument("--list", action="store_true")
     args = parser.parse_args(argv)
     if args.list:
-        print("\n".join(f"{name}: {f.__doc__.splitlines()[0]}" for name, f in FIGURES.items()))
+        print("\n".join(f"{name}: {f.__doc__.splitlines()[0]}" for name, f in every.items()))
         return 0
-    unknown = [n for n in args.names if n not in FIGURES]
+    unknown = [n for n in args.names if n not in every]
     if unknown:
-        parser.error(f"unknown figure {unknown[0]!r}; allowed: {', '.join(FIGURES)}")
+        parser.error(f"unknown figure {unknown[0]!r}; allowed: {', '.join(every)}")
     OUT.mkdir(parents=True, exist_ok=True)
     for name in args.names or FIGURES:
         start = time.perf_counter()
-        FIGURES[name]()
+        every[name]()
         print(f"{name}: {time.perf_counter() - start:.1f} s", flush=True)
     return 0
 

@@ -89,7 +89,8 @@ def test_every_epoch_visits_every_transition_once():
 @pytest.mark.unit
 @pytest.mark.parametrize("options,field", [
     (dict(num_minibatches=5), "num_minibatches"),     # 16 envs x 64 steps = 1024
-    (dict(norm="batch_norm"), "norm"),
+    (dict(norm="group_norm"), "norm"),
+    (dict(norm="batch_norm", num_minibatches=1024), "num_minibatches"),  # of 1 each
     (dict(network="nature_cnn"), "network"),
     (dict(td_lambda=1.5), "td_lambda"),
     (dict(reward_scale=0.0), "reward_scale"),
@@ -149,6 +150,72 @@ def test_vmapped_seeds_differ_and_resume_is_exact(tmp_path):
                                    num_heldout_states=8)
     kernels = np.asarray(whole.params["params"]["Dense_0"]["kernel"])
     assert not np.allclose(kernels[0], kernels[1])
+
+
+@pytest.mark.unit
+@pytest.mark.parametrize("network,obs_shape", [("mlp", (3,)), ("minatar_cnn", (4, 4, 2))])
+def test_batch_norm_learns_by_batch_statistics_and_acts_by_running_averages(network,
+                                                                               obs_shape):
+    agent = PQN(PQNConfig(network=network, norm="batch_norm", hidden_sizes=(5,),
+                          learning_rate_decay=False), num_actions=2)
+    hyperparams = dict(learning_rate=1e-2, adam_eps=1e-8, max_grad_norm=10.0)
+    state = agent.init(jax.random.PRNGKey(0), jnp.zeros(obs_shape), hyperparams)
+    stats = state.params["batch_stats"]["BatchNorm_0"]
+    np.testing.assert_array_equal(stats["mean"], 0.0)
+    np.testing.assert_array_equal(stats["var"], 1.0)
+    obs = jax.random.normal(jax.random.PRNGKey(1), (8,) + obs_shape) + 2.0
+    batch = dict(obs=obs, action=jnp.zeros(8, jnp.int32), target=jnp.ones(8))
+    new, _ = jax.jit(agent.update)(state, hyperparams, batch)
+    # the running mean moved 1% (Flax's momentum 0.99) of the way to the batch's mean of
+    # the first layer's pre-activations (computed with the weights before the step)
+    layer = state.params["params"]["Dense_0" if network == "mlp" else "PatchConv_0"]
+    if network == "mlp":
+        pre = obs @ layer["kernel"] + layer["bias"]
+    else:
+        pre = jax.lax.conv_general_dilated(obs, layer["kernel"], (1, 1), "VALID",
+                                           dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        pre = (pre + layer["bias"]).reshape(-1, pre.shape[-1])
+    np.testing.assert_allclose(new.params["batch_stats"]["BatchNorm_0"]["mean"],
+                               0.01 * pre.mean(axis=0), rtol=1e-4, atol=1e-6)
+    assert not np.allclose(new.params["params"]["Dense_0"]["kernel"],
+                           state.params["params"]["Dense_0"]["kernel"])
+    # acting and evaluation use the running averages: one state's Q-values do not
+    # depend on the batch it comes in, unlike the learning pass's
+    q_alone = agent.q_values(new.params, obs[:1])
+    q_in_batch = agent.q_values(new.params, obs)[:1]
+    np.testing.assert_allclose(q_alone, q_in_batch, rtol=1e-5, atol=1e-6)
+    trainable = {"params": new.params["params"]}
+    learn_alone, _ = agent.learning_q_values(trainable, {"batch_stats": new.params[
+        "batch_stats"]}, obs[:2])
+    learn_in_batch, _ = agent.learning_q_values(trainable, {"batch_stats": new.params[
+        "batch_stats"]}, obs)
+    assert not np.allclose(learn_alone[:1], learn_in_batch[:1], atol=1e-4)
+    actions, values = agent.greedy(new.params, obs)
+    np.testing.assert_allclose(values, agent.q_values(new.params, obs).max(axis=-1))
+
+
+@pytest.mark.learning
+def test_batch_norm_probe_learns_its_known_values():
+    config = dataclasses.replace(PROBE, norm="batch_norm")
+    np.testing.assert_allclose(_q("Probe-TwoStep", [[1.0, 0.0], [0.0, 1.0]], config=config),
+                               [GAMMA, 1.0], atol=0.05)
+
+
+@pytest.mark.edge
+def test_batch_norm_statistics_are_checkpointed_and_resume_exactly(tmp_path):
+    config = PQNConfig(hidden_sizes=(16,), rollout_steps=8, num_minibatches=4,
+                       norm="batch_norm")
+    whole = assert_resume_is_exact(config, tmp_path, 1_024, env="CartPole-v1", seeds=2,
+                                   num_envs=8, total_steps=3_072, eval_period=1_024,
+                                   checkpoint_period=1_024, num_eval_episodes=2,
+                                   num_heldout_states=8)
+    means = np.asarray(whole.params["batch_stats"]["BatchNorm_0"]["mean"])
+    assert means.shape == (2, 16) and np.all(means != 0.0)   # moved, per seed
+    assert not np.allclose(means[0], means[1])
+    loaded = qlearn.load(tmp_path / "whole")
+    np.testing.assert_array_equal(
+        np.asarray(loaded.params["batch_stats"]["BatchNorm_0"]["var"]),
+        np.asarray(whole.params["batch_stats"]["BatchNorm_0"]["var"]))
 
 
 @pytest.mark.learning

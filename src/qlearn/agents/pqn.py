@@ -48,7 +48,9 @@ class PQNConfig:
     Attributes:
       hidden_sizes: widths of the MLP's hidden layers.
       network: "mlp" or "minatar_cnn" (``qlearn.networks.catalog``).
-      norm: "layer_norm" (PQN's) or "none".
+      norm: "layer_norm" (PQN's), "batch_norm" (purejaxql's other option: the learning
+        forward pass normalises by its minibatch's statistics and updates running
+        averages, which acting, the targets and evaluation use) or "none".
       learning_rate: the optimiser's step size (> 0).
       learning_rate_decay: decay the step size linearly to 0 over the run's updates.
       optimizer: "radam" (purejaxql's) or "adam".
@@ -106,8 +108,19 @@ class PQNConfig:
 
 @struct.dataclass
 class PQNState:
+    """``params``: the network's Flax variables, {"params": ...} and, with batch_norm,
+    {"batch_stats": ...} (the running averages, so that they are checkpointed, vmapped
+    over seeds and kept with the best parameters like the weights); ``opt_state``: the
+    optimiser's, over the "params" collection only."""
+
     params: Any
     opt_state: Any
+
+
+def split_variables(variables) -> tuple[dict, dict]:
+    """(the trainable {"params": ...}, the other collections: {"batch_stats": ...} or {})."""
+    return ({"params": variables["params"]},
+            {name: value for name, value in variables.items() if name != "params"})
 
 
 class PQN:
@@ -142,12 +155,24 @@ class PQN:
 
     def init(self, key, example_obs, hyperparams) -> PQNState:
         """Fresh parameters and optimiser state. example_obs: one observation."""
-        params = self.network.init(key, jnp.asarray(example_obs)[None])
-        return PQNState(params, self._optimizer(hyperparams).init(params))
+        variables = self.network.init(key, jnp.asarray(example_obs)[None])
+        trainable, _ = split_variables(variables)
+        return PQNState(variables, self._optimizer(hyperparams).init(trainable))
 
     def q_values(self, params, obs):
-        """obs: [batch, *obs_shape] -> [batch, num_actions]."""
+        """obs: [batch, *obs_shape] -> [batch, num_actions]; ``params``: the variables
+        (with batch_norm, normalised by the running averages: acting, targets, evaluation)."""
         return self.network.apply(params, obs)
+
+    def learning_q_values(self, trainable, batch_stats, obs):
+        """The learning forward pass: Q-values [batch, num_actions] and the other
+        collections after it. With batch_norm, normalised by this batch's statistics,
+        and the running averages updated (Flax's momentum 0.99); otherwise as q_values
+        and ``batch_stats`` ({}) unchanged."""
+        if self.config.norm != "batch_norm":
+            return self.network.apply(trainable, obs), batch_stats
+        return self.network.apply({**trainable, **batch_stats}, obs, train=True,
+                                  mutable=["batch_stats"])
 
     def exploration_parameter(self, hyperparams, step):
         """epsilon at ``step`` env steps."""
@@ -184,21 +209,25 @@ class PQN:
         return returns(rollout["reward"] * hyperparams["reward_scale"], rollout["discount"],
                        v_t, hyperparams["td_lambda"], ~rollout["last"])
 
-    def loss(self, params, hyperparams, batch):
+    def loss(self, trainable, hyperparams, batch, batch_stats=None):
         """Mean loss of Q(obs, action) against the targets of a minibatch (obs [B, ...],
-        action [B], target [B]), and the TD errors [B]."""
-        q = self.q_values(params, batch["obs"])
+        action [B], target [B]) in the learning forward pass, and (the TD errors [B], the
+        other collections after the pass). ``trainable``: {"params": ...}."""
+        q, batch_stats = self.learning_q_values(trainable, batch_stats or {}, batch["obs"])
         q_taken = jnp.take_along_axis(q, batch["action"][:, None], axis=-1)[:, 0]
         td = batch["target"] - q_taken
-        return losses.td_loss(td, self.config.loss), td
+        return losses.td_loss(td, self.config.loss), (td, batch_stats)
 
     def update(self, state: PQNState, hyperparams, batch):
-        """One gradient step on a minibatch. Returns (new state, loss)."""
-        (loss, _), grads = jax.value_and_grad(self.loss, has_aux=True)(
-            state.params, hyperparams, batch)
+        """One gradient step on a minibatch (with batch_norm, the running averages move
+        with it). Returns (new state, loss)."""
+        trainable, batch_stats = split_variables(state.params)
+        (loss, (_, batch_stats)), grads = jax.value_and_grad(self.loss, has_aux=True)(
+            trainable, hyperparams, batch, batch_stats)
         updates, opt_state = self._optimizer(hyperparams).update(grads, state.opt_state,
-                                                                 state.params)
-        return PQNState(optax.apply_updates(state.params, updates), opt_state), loss
+                                                                 trainable)
+        return PQNState({**optax.apply_updates(trainable, updates), **batch_stats},
+                        opt_state), loss
 
     def example_action(self):
         """One unbatched action."""

@@ -101,15 +101,19 @@ def _pyplot():
     return plt
 
 
-def figure_return_and_q(runs: dict[str, list[dict]], out: Path) -> Path:
+def figure_return_and_q(runs: dict[str, list[dict]], out: Path,
+                        legend_title: str | None = None) -> Path:
     """Mnih et al. (2013) Figure 4 style: eval return and mean max-Q on held-out states over
-    training, two panels, one line (mean over seeds, min-max band) per configuration."""
+    training, two panels, one line (mean over seeds, min-max band) per configuration.
+    ``legend_title`` says what was compared; the seed count is added to it."""
     plt = _pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), dpi=120)
+    seed_counts = set()
     for ax, column, title in ((axes[0], "eval_return_mean", "average greedy return"),
                               (axes[1], "avg_max_q", "average max-Q on held-out states")):
         for label, rows in runs.items():
             steps, values = curve(rows, column)
+            seed_counts.add(values.shape[0])
             line, = ax.plot(steps, np.nanmean(values, axis=0), label=label)
             ax.fill_between(steps, np.nanmin(values, axis=0), np.nanmax(values, axis=0),
                             color=line.get_color(), alpha=0.15, linewidth=0)
@@ -117,7 +121,10 @@ def figure_return_and_q(runs: dict[str, list[dict]], out: Path) -> Path:
         ax.set_ylabel(column_label(column))
         steps_axis(ax)
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8, title="mean over seeds, band min-max")
+    seeds = "/".join(str(n) for n in sorted(seed_counts))
+    band = f"line: mean over {seeds} seeds; band: min to max"
+    axes[0].legend(fontsize=8, title_fontsize=8,
+                   title=f"{legend_title}\n{band}" if legend_title else band)
     fig.tight_layout()
     fig.savefig(out)
     plt.close(fig)
@@ -193,7 +200,9 @@ def run_compare(grid: dict[str, list], config=None, *, env: str = "CartPole-v1",
         runs[label] = result.metrics
     table = summarise(runs)
     write_table(table, out)
-    figure_return_and_q(runs, out / "return_and_q.png")
+    varied = [k for k in grid if len(grid[k]) > 1]
+    figure_return_and_q(runs, out / "return_and_q.png",
+                        legend_title=f"{env}: {', '.join(varied) or 'one configuration'}")
     figure_estimate_vs_truth(runs, out / "estimate_vs_truth.png")
     figure_estimate_vs_truth(runs, out / "start_estimate_vs_truth.png", start_state=True)
     return table

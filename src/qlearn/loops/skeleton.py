@@ -72,6 +72,11 @@ def validate_sizes(agent_config, train_config) -> None:
                 agent_config.num_minibatches,
                 f"must divide num_envs x rollout_steps ({num_envs} x "
                 f"{agent_config.rollout_steps} = {size})")
+        require(getattr(agent_config, "norm", "") != "batch_norm"
+                or size // agent_config.num_minibatches >= 2, "num_minibatches",
+                agent_config.num_minibatches, "leaves minibatches of one transition, which "
+                "batch_norm cannot normalise (needs num_envs x rollout_steps / "
+                "num_minibatches >= 2)")
         return
     n_step = getattr(agent_config, "n_step", 1)  # QT-Opt: one-step targets
     require(agent_config.buffer_size >= num_envs * n_step, "buffer_size",

@@ -41,20 +41,21 @@ class MinAtarQNetwork(nn.Module):
 
     Attributes:
       num_actions: size of the output.
-      norm: "none", or "layer_norm" after the convolution and the dense layer, before
-        their ReLUs (as PQN's MinAtar network).
+      norm: "none", or "layer_norm" (or "batch_norm") after the convolution and the
+        dense layer, before their ReLUs (as PQN's MinAtar network).
     """
 
     num_actions: int
     norm: str = "none"
 
     @nn.compact
-    def __call__(self, obs):
-        """obs: [batch, height, width, channels] (MinAtar's layout) -> [batch, num_actions]."""
+    def __call__(self, obs, train: bool = False):
+        """obs: [batch, height, width, channels] (MinAtar's layout) -> [batch, num_actions].
+        ``train``: batch statistics for "batch_norm" (``qlearn.networks.mlp.normalise``)."""
         x = obs.astype(jnp.float32)
-        x = nn.relu(normalise(self.norm, PatchConv(16, (3, 3))(x)))
+        x = nn.relu(normalise(self.norm, PatchConv(16, (3, 3))(x), train))
         x = x.reshape((x.shape[0], -1))
-        x = nn.relu(normalise(self.norm, nn.Dense(128)(x)))
+        x = nn.relu(normalise(self.norm, nn.Dense(128)(x), train))
         return nn.Dense(self.num_actions)(x)
 
 

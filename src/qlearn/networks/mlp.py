@@ -7,12 +7,20 @@ from typing import Sequence
 import flax.linen as nn
 import jax.numpy as jnp
 
-NORMS = ("none", "layer_norm")
+NORMS = ("none", "layer_norm", "batch_norm")
 
 
-def normalise(norm: str, x):
-    """``x`` through the named normalisation (inside a compact module): none or LayerNorm."""
-    return nn.LayerNorm()(x) if norm == "layer_norm" else x
+def normalise(norm: str, x, train: bool = False):
+    """``x`` through the named normalisation (inside a compact module): none, LayerNorm,
+    or BatchNorm (Ioffe & Szegedy 2015) over every axis but the last. BatchNorm keeps
+    running averages in the ``batch_stats`` collection: with ``train`` it normalises by
+    the batch's statistics and updates the averages (the caller makes the collection
+    mutable), otherwise it normalises by the averages."""
+    if norm == "layer_norm":
+        return nn.LayerNorm()(x)
+    if norm == "batch_norm":
+        return nn.BatchNorm(use_running_average=not train)(x)
+    return x
 
 
 class MLPQNetwork(nn.Module):
@@ -22,7 +30,8 @@ class MLPQNetwork(nn.Module):
       num_actions: size of the output.
       hidden_sizes: widths of the hidden layers.
       norm: "none", or "layer_norm": LayerNorm (Ba et al. 2016) after each hidden
-        layer's affine map, before its ReLU (as PQN, Gallici et al. 2025).
+        layer's affine map, before its ReLU (as PQN, Gallici et al. 2025), or
+        "batch_norm": BatchNorm there (PQN's other option, see ``normalise``).
     """
 
     num_actions: int
@@ -30,9 +39,10 @@ class MLPQNetwork(nn.Module):
     norm: str = "none"
 
     @nn.compact
-    def __call__(self, obs):
-        """obs: [batch, *obs_shape] -> [batch, num_actions]."""
+    def __call__(self, obs, train: bool = False):
+        """obs: [batch, *obs_shape] -> [batch, num_actions]. ``train``: batch statistics
+        for "batch_norm" (ignored by the other norms)."""
         x = jnp.reshape(obs, (obs.shape[0], -1)).astype(jnp.float32)
         for width in self.hidden_sizes:
-            x = nn.relu(normalise(self.norm, nn.Dense(width)(x)))
+            x = nn.relu(normalise(self.norm, nn.Dense(width)(x), train))
         return nn.Dense(self.num_actions)(x)
