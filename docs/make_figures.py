@@ -238,11 +238,11 @@ def cem():
 
 
 def qt_opt():
-    """Tutorial 9: QT-Opt on Pendulum-v1, 2 seeds, 20k env steps."""
+    """Tutorial 9: QT-Opt on Pendulum-v1, 1 seed, 20k env steps."""
     from qlearn.agents.qt_opt import QTOptConfig
     from qlearn.experiment.plots import learning_curves
 
-    runs = _train_runs({"QT-Opt, defaults": QTOptConfig()}, "Pendulum-v1", seeds=2,
+    runs = _train_runs({"QT-Opt, defaults": QTOptConfig()}, "Pendulum-v1", seeds=1,
                        total_steps=20_000)
     learning_curves(runs, OUT / "qt_opt_pendulum.png",
                     title="QT-Opt on Pendulum-v1 (JAX-native), 20k env steps")
@@ -277,10 +277,36 @@ def figure4_minatar():
              "figure4_breakout_minatar.png", total_steps=400_000, eval_period=10_000)
 
 
+def _multistep(env: str, out: str, *options: str) -> None:
+    """``benchmarks/multistep.py`` on one env (its table and JSON lines printed), its
+    curves.png copied to docs/figures/``out``."""
+    import subprocess
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "multistep.py"
+    with tempfile.TemporaryDirectory() as folder:
+        subprocess.run([sys.executable, str(script), "--env", env, "--out", folder, *options],
+                       check=True)
+        shutil.copy(Path(folder) / env / "curves.png", BENCHMARK_OUT / out)
+
+
+def multistep_cartpole():
+    """Benchmarks page: n-step targets and corrections on CartPole-v1 (7 configurations),
+    3 seeds each, 100k env steps: ``benchmarks/multistep.py --seeds 3``."""
+    _multistep("CartPole-v1", "multistep_cartpole.png", "--seeds", "3")
+
+
+def multistep_minatar():
+    """Benchmarks page: n-step targets and corrections on Breakout-MinAtar (Figure 4's
+    MLP settings), 2 seeds each, 100k env steps (the table's run had 5 seeds, 400k)."""
+    _multistep("Breakout-MinAtar", "multistep_breakout_minatar.png", "--seeds", "2",
+               "--total-steps", "100000")
+
+
 FIGURES = {f.__name__: f for f in (gridworld, exploration, dqn, double_dqn, n_step,
                                    observations, cem, qt_opt)}
 # the Benchmarks page's figures (docs/figures/), longer runs: only when named
-BENCHMARK_FIGURES = {f.__name__: f for f in (figure4_cartpole, figure4_minatar)}
+BENCHMARK_FIGURES = {f.__name__: f for f in (figure4_cartpole, figure4_minatar,
+                                             multistep_cartpole, multistep_minatar)}
 
 
 def main(argv=None) -> int:

@@ -6,7 +6,9 @@ counts given as keyword arguments (``total_steps=50_000``, ``episodes=20``, ``se
 ... see CAPS) are lowered to at most the cap, so the blocks on the page stay exactly what
 a reader copies. A page's blocks run in order in one namespace (later blocks may use
 earlier names), in a temporary working directory. A block preceded by a line
-``<!-- not run: REASON -->`` is skipped, and REASON must be given.
+``<!-- not run: REASON -->`` is skipped, and REASON must be given. All the selected pages
+run one after another in one subprocess (``page_results``), so JAX starts once and the
+programs the pages share compile once.
 """
 
 from __future__ import annotations
@@ -86,18 +88,63 @@ def test_shorten_and_not_run_markers():
                 assert following.startswith("```"), f"{_rel(page)}:{k + 1}: not before a block"
 
 
+# XLA's compile time, not the 2k-step runs, is most of the blocks' cost: the runner
+# compiles without LLVM's optimisations (about half the CPU time of a page, measured).
+FAST_COMPILE = "--xla_backend_optimization_level=0"
+
+
+def run_pages(pages: list[Path]) -> dict[str, str | None]:
+    """Run each page's Python blocks as described above, in this process, page after
+    page. Returns page -> None if its blocks ran, else the failing block's traceback."""
+    import contextlib
+    import io
+    import tempfile
+    import traceback
+
+    results = {}
+    for page in pages:
+        folder = tempfile.mkdtemp(prefix="qlearn-docs-")
+        os.chdir(folder)
+        # a real module, so that dataclasses defined in a block can find their module
+        module = types.ModuleType("qlearn_docs_page")
+        sys.modules[module.__name__] = module
+        results[_rel(page)] = None
+        for block in blocks(page):
+            if block["lang"] != "python" or block["skip"]:
+                continue
+            name = f"{_rel(page)}:{block['line']}"
+            try:
+                with contextlib.redirect_stdout(io.StringIO()):
+                    exec(compile(shorten(block["source"]), name, "exec"),  # noqa: S102
+                         module.__dict__)
+            except BaseException:  # noqa: BLE001 - reported by the page's test
+                results[_rel(page)] = f"{name}:\n{traceback.format_exc()[-4000:]}"
+                break
+    return results
+
+
+@pytest.fixture(scope="session")
+def page_results(request, tmp_path_factory):
+    """Every selected page's blocks, run in ONE subprocess (one JAX start-up, one
+    in-memory compile cache, the session's persistent one, FAST_COMPILE)."""
+    import json
+
+    wanted = [item.callspec.params["page"] for item in request.session.items
+              if item.originalname == "test_python_blocks_run"]
+    out = tmp_path_factory.mktemp("docs") / "results.json"
+    flags = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE}".strip()
+    done = subprocess.run([sys.executable, __file__, str(out), *map(str, wanted)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=1800,
+                          env={**os.environ, "XLA_FLAGS": flags})
+    assert done.returncode == 0, done.stderr[-4000:]
+    return json.loads(out.read_text())
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("page", _python_pages(), ids=_rel)
-def test_python_blocks_run(page, tmp_path, monkeypatch, capsys):
-    monkeypatch.chdir(tmp_path)
-    # a real module, so that dataclasses defined in a block can find their module
-    module = types.ModuleType("qlearn_docs_page")
-    monkeypatch.setitem(sys.modules, module.__name__, module)
-    for block in blocks(page):
-        if block["lang"] != "python" or block["skip"]:
-            continue
-        code = compile(shorten(block["source"]), f"{_rel(page)}:{block['line']}", "exec")
-        exec(code, module.__dict__)  # noqa: S102 - the docs' own examples
+def test_python_blocks_run(page, page_results):
+    failure = page_results[_rel(page)]
+    assert failure is None, failure
 
 
 def _links(page: Path):
@@ -149,3 +196,13 @@ def test_mkdocs_build_strict(tmp_path):
         for host in ("fonts.googleapis.com", "fonts.gstatic.com", "cdn.jsdelivr.net",
                      "unpkg.com", "cdnjs.cloudflare.com"):
             assert host not in text, f"{html.relative_to(site)} loads from {host}"
+
+
+if __name__ == "__main__":   # the runner of page_results: results.json page...
+    import json
+
+    from qlearn.api import enable_compilation_cache
+
+    enable_compilation_cache()  # $QLEARN_CACHE_DIR: the test session's
+    target = Path(sys.argv[1])
+    target.write_text(json.dumps(run_pages([Path(p) for p in sys.argv[2:]])))
