@@ -8,10 +8,13 @@ Each figure is a function below, named as on the command line, running the code 
 tutorial page shows and writing the figure where the page reads it. Each training run is
 short (20k env steps at most); measured on this project's 2-core CPU while other jobs
 kept its load average at 4-5: gridworld 12 s, exploration 10 s, cem 5 s, observations
-5 s, double_dqn 42 s, dqn 65-93 s (3 runs), n_step 106-146 s (3 runs), qt_opt 100-139 s
-(one 2-seed run). An idle machine is faster. The benchmark
-figures in docs/figures/ (not tutorial/) come from the longer commands on the
-Benchmarks page, not from this script.
+5 s, double_dqn 42 s, dqn 65-93 s (3 runs), n_step 106-146 s (3 runs); qt_opt (one
+1-seed run) 74 s of CPU time, 8.8 min wall at a load average of 27.
+An idle machine is faster.
+
+The Benchmarks page's figures in docs/figures/ (not tutorial/) are longer runs, made
+only when named: figure4_cartpole, figure4_minatar, multistep_cartpole and
+multistep_minatar (``--list`` gives each one's budget).
 """
 
 from __future__ import annotations
@@ -297,9 +300,8 @@ def multistep_cartpole():
 
 def multistep_minatar():
     """Benchmarks page: n-step targets and corrections on Breakout-MinAtar (Figure 4's
-    MLP settings), 2 seeds each, 100k env steps (the table's run had 5 seeds, 400k)."""
-    _multistep("Breakout-MinAtar", "multistep_breakout_minatar.png", "--seeds", "2",
-               "--total-steps", "100000")
+    MLP settings), 5 seeds each, 400k env steps, the table's run (over 30 CPU-minutes)."""
+    _multistep("Breakout-MinAtar", "multistep_breakout_minatar.png", "--seeds", "5")
 
 
 FIGURES = {f.__name__: f for f in (gridworld, exploration, dqn, double_dqn, n_step,
@@ -318,7 +320,8 @@ def main(argv=None) -> int:
     parser.add_argument("--list", action="store_true")
     args = parser.parse_args(argv)
     if args.list:
-        print("\n".join(f"{name}: {f.__doc__.splitlines()[0]}" for name, f in every.items()))
+        print("\n".join(f"{name}: {' '.join(f.__doc__.split(chr(10) * 2)[0].split())}"
+                        for name, f in every.items()))
         return 0
     unknown = [n for n in args.names if n not in every]
     if unknown:

@@ -415,5 +415,6 @@ def write_results(out: Path, spec: Spec, trials: list[Trial],
     text = write_table(table, out, summaries=("final_return", "auc_return"))
     learning_curves(ordered, out / "learning_curves.png",
                     title=f"{spec.name + ': ' if spec.name else ''}sweep on {spec.env}")
-    figure_return_and_q(ordered, out / "return_and_q.png", legend_title=f"trials on {spec.env}")
+    figure_return_and_q(ordered, out / "return_and_q.png",
+                        legend_title=f"trials on {spec.env}")
     return table, text
