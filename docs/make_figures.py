@@ -8,10 +8,13 @@ Each figure is a function below, named as on the command line, running the code 
 tutorial page shows and writing the figure where the page reads it. Each training run is
 short (20k env steps at most); measured on this project's 2-core CPU while other jobs
 kept its load average at 4-5: gridworld 12 s, exploration 10 s, cem 5 s, observations
-5 s, double_dqn 42 s, dqn 65-93 s (3 runs), n_step 106-146 s (3 runs), qt_opt 100-139 s
-(one 2-seed run). An idle machine is faster. The benchmark
-figures in docs/figures/ (not tutorial/) come from the longer commands on the
-Benchmarks page, not from this script.
+5 s, double_dqn 42 s, dqn 65-93 s (3 runs), n_step 106-146 s (3 runs); qt_opt (one
+1-seed run) 74 s of CPU time, 8.8 min wall at a load average of 27.
+An idle machine is faster.
+
+The Benchmarks page's figures in docs/figures/ (not tutorial/) are longer runs, made
+only when named: figure4_cartpole, figure4_minatar, multistep_cartpole and
+multistep_minatar (``--list`` gives each one's budget).
 """
 
 from __future__ import annotations
@@ -25,7 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-OUT = Path(__file__).resolve().parent / "figures" / "tutorial"
+BENCHMARK_OUT = Path(__file__).resolve().parent / "figures"
+OUT = BENCHMARK_OUT / "tutorial"
 
 
 def _pyplot():
@@ -237,35 +241,95 @@ def cem():
 
 
 def qt_opt():
-    """Tutorial 9: QT-Opt on Pendulum-v1, 2 seeds, 20k env steps."""
+    """Tutorial 9: QT-Opt on Pendulum-v1, 1 seed, 20k env steps."""
     from qlearn.agents.qt_opt import QTOptConfig
     from qlearn.experiment.plots import learning_curves
 
-    runs = _train_runs({"QT-Opt, defaults": QTOptConfig()}, "Pendulum-v1", seeds=2,
+    runs = _train_runs({"QT-Opt, defaults": QTOptConfig()}, "Pendulum-v1", seeds=1,
                        total_steps=20_000)
     learning_curves(runs, OUT / "qt_opt_pendulum.png",
                     title="QT-Opt on Pendulum-v1 (JAX-native), 20k env steps")
 
 
+def _figure4(env: str, config, label: str, out: str, **options) -> None:
+    """One DQN configuration on ``env``, 5 vmapped seeds: Figure 4's two panels."""
+    from qlearn.experiment.compare import figure_return_and_q
+
+    runs = _train_runs({label: config}, env, seeds=5, **options)
+    figure_return_and_q(runs, BENCHMARK_OUT / out,
+                        legend_title=f"{env}, {options['total_steps'] // 1000}k env steps")
+
+
+def figure4_cartpole():
+    """Benchmarks page: Mnih et al. (2013) Figure 4 at CPU scale, DQN with the defaults
+    on CartPole-v1, 5 seeds, 100k env steps (greedy evaluation every 2k)."""
+    import qlearn
+
+    _figure4("CartPole-v1", qlearn.DQNConfig(), "DQN, defaults", "figure4_cartpole.png",
+             total_steps=100_000, eval_period=2_000)
+
+
+def figure4_minatar():
+    """Benchmarks page: Figure 4 on Breakout-MinAtar, an MLP on the 10x10x4 frames
+    (buffer 100k, epsilon over 100k steps, lr 1e-3), 5 seeds, 400k env steps."""
+    import qlearn
+
+    config = qlearn.DQNConfig(buffer_size=100_000, epsilon_decay_steps=100_000,
+                              learning_rate=1e-3)
+    _figure4("Breakout-MinAtar", config, "DQN (MLP), lr 1e-3, buffer 100k",
+             "figure4_breakout_minatar.png", total_steps=400_000, eval_period=10_000)
+
+
+def _multistep(env: str, out: str, *options: str) -> None:
+    """``benchmarks/multistep.py`` on one env (its table and JSON lines printed), its
+    curves.png copied to docs/figures/``out``."""
+    import subprocess
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "multistep.py"
+    with tempfile.TemporaryDirectory() as folder:
+        subprocess.run([sys.executable, str(script), "--env", env, "--out", folder, *options],
+                       check=True)
+        shutil.copy(Path(folder) / env / "curves.png", BENCHMARK_OUT / out)
+
+
+def multistep_cartpole():
+    """Benchmarks page: n-step targets and corrections on CartPole-v1 (7 configurations),
+    3 seeds each, 100k env steps: ``benchmarks/multistep.py --seeds 3``."""
+    _multistep("CartPole-v1", "multistep_cartpole.png", "--seeds", "3")
+
+
+def multistep_minatar():
+    """Benchmarks page: n-step targets and corrections on Breakout-MinAtar (Figure 4's
+    MLP settings), 5 seeds each, 400k env steps, the table's run (over 30 CPU-minutes)."""
+    _multistep("Breakout-MinAtar", "multistep_breakout_minatar.png", "--seeds", "5")
+
+
 FIGURES = {f.__name__: f for f in (gridworld, exploration, dqn, double_dqn, n_step,
                                    observations, cem, qt_opt)}
+# the Benchmarks page's figures (docs/figures/), longer runs: only when named
+BENCHMARK_FIGURES = {f.__name__: f for f in (figure4_cartpole, figure4_minatar,
+                                             multistep_cartpole, multistep_minatar)}
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("names", nargs="*", help=f"figures (default all): {', '.join(FIGURES)}")
+    every = {**FIGURES, **BENCHMARK_FIGURES}
+    parser.add_argument("names", nargs="*",
+                        help=f"figures (default: the tutorial's, {', '.join(FIGURES)}; "
+                        f"benchmark figures when named: {', '.join(BENCHMARK_FIGURES)})")
     parser.add_argument("--list", action="store_true")
     args = parser.parse_args(argv)
     if args.list:
-        print("\n".join(f"{name}: {f.__doc__.splitlines()[0]}" for name, f in FIGURES.items()))
+        print("\n".join(f"{name}: {' '.join(f.__doc__.split(chr(10) * 2)[0].split())}"
+                        for name, f in every.items()))
         return 0
-    unknown = [n for n in args.names if n not in FIGURES]
+    unknown = [n for n in args.names if n not in every]
     if unknown:
-        parser.error(f"unknown figure {unknown[0]!r}; allowed: {', '.join(FIGURES)}")
+        parser.error(f"unknown figure {unknown[0]!r}; allowed: {', '.join(every)}")
     OUT.mkdir(parents=True, exist_ok=True)
     for name in args.names or FIGURES:
         start = time.perf_counter()
-        FIGURES[name]()
+        every[name]()
         print(f"{name}: {time.perf_counter() - start:.1f} s", flush=True)
     return 0
 

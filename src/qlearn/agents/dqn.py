@@ -159,6 +159,8 @@ class DQNConfig:
                            "distributional", "noisy_nets"))
         problem = check_norm(self.network, self.norm)
         require(problem is None, "norm", self.norm, problem or "")
+        require(self.norm != "batch_norm", "norm", self.norm,
+                "allowed for DQN: none, layer_norm (batch_norm is PQN's)")
         check_positive(self, ("temperature", "noisy_sigma0"))
         check_unit_interval(self, ("td_lambda", "target_epsilon", "importance_exponent_start",
                                    "importance_exponent_end"))

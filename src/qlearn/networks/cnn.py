@@ -42,8 +42,8 @@ class MinAtarQNetwork(nn.Module):
 
     Attributes:
       num_actions: size of the output.
-      norm: "none", or "layer_norm" after the convolution and the dense layer, before
-        their ReLUs (as PQN's MinAtar network).
+      norm: "none", or "layer_norm" (or "batch_norm") after the convolution and the
+        dense layer, before their ReLUs (as PQN's MinAtar network).
       dueling, num_atoms, noisy: Rainbow's parts (``qlearn.networks.heads.q_head``);
         noisy makes the dense layers ``NoisyDense`` (the convolution stays plain).
     """
@@ -55,12 +55,13 @@ class MinAtarQNetwork(nn.Module):
     noisy: bool = False
 
     @nn.compact
-    def __call__(self, obs):
-        """obs: [batch, height, width, channels] (MinAtar's layout) -> [batch, num_actions]."""
+    def __call__(self, obs, train: bool = False):
+        """obs: [batch, height, width, channels] (MinAtar's layout) -> [batch, num_actions].
+        ``train``: batch statistics for "batch_norm" (``qlearn.networks.mlp.normalise``)."""
         x = obs.astype(jnp.float32)
-        x = nn.relu(normalise(self.norm, PatchConv(16, (3, 3))(x)))
+        x = nn.relu(normalise(self.norm, PatchConv(16, (3, 3))(x), train))
         x = x.reshape((x.shape[0], -1))
-        x = nn.relu(normalise(self.norm, dense(128, self.noisy)(x)))
+        x = nn.relu(normalise(self.norm, dense(128, self.noisy)(x), train))
         return q_head(x, self.num_actions, self.dueling, self.num_atoms, self.noisy)
 
 
