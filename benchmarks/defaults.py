@@ -23,9 +23,11 @@ import time
 SEEDS = 20
 STEPS = 100_000
 
-# Changes to the defaults before this sweep (lr 1e-2 constant, squared loss, no norm,
-# buffer 20k, target copy every 400 env steps, one update per 16 env steps, 16 envs).
-BEFORE = dict(learning_rate=1e-2, learning_rate_decay=False, norm="none")
+# The defaults before this sweep (lr 1e-2 constant, no norm, target copy every 400 env
+# steps; squared loss, buffer 20k, one update per 16 env steps, 16 envs as today); each
+# candidate changes some of them.
+BEFORE = dict(learning_rate=1e-2, learning_rate_decay=False, norm="none",
+              target_update_period=400)
 CANDIDATES = [
     dict(BEFORE),
     dict(BEFORE, loss="huber"),
@@ -39,6 +41,12 @@ CANDIDATES = [
          buffer_size=50_000),
     dict(BEFORE, learning_rate_decay=True, norm="layer_norm", learning_rate=2.5e-3,
          train_period=8),
+    dict(BEFORE, learning_rate_decay=True, norm="layer_norm", learning_rate=5e-3,
+         buffer_size=10_000),
+    dict(BEFORE, learning_rate_decay=True, norm="layer_norm", learning_rate=5e-3,
+         target_update_period=200),  # chosen: the defaults since this sweep
+    dict(BEFORE, learning_rate_decay=True, norm="layer_norm", learning_rate=5e-3,
+         buffer_size=10_000, target_update_period=200),
 ]
 
 
@@ -58,14 +66,14 @@ def judge(metrics: list[dict]) -> dict:
                 final_min=float(final.min()), last5_min=float(last5.min()))
 
 
-def child(index: int) -> None:
+def child(index: int, seed: int) -> None:
     start = time.perf_counter()
     import qlearn
 
     changes = CANDIDATES[index]
     result = qlearn.train(qlearn.DQNConfig(**changes), env="CartPole-v1", seeds=SEEDS,
-                          total_steps=STEPS, num_eval_episodes=20, out=None)
-    print(json.dumps(dict(candidate=index, changes=changes, **judge(result.metrics),
+                          total_steps=STEPS, num_eval_episodes=20, seed=seed, out=None)
+    print(json.dumps(dict(candidate=index, changes=changes, seed=seed, **judge(result.metrics),
                           wall_s=round(time.perf_counter() - start, 1),
                           load=round(os.getloadavg()[0], 1))), flush=True)
 
@@ -73,14 +81,16 @@ def child(index: int) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", default="", help="comma-separated candidate indices")
+    parser.add_argument("--seed", type=int, default=0, help="base seed of the 20 seeds")
     parser.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child is not None:
-        return child(args.child)
+        return child(args.child, args.seed)
     chosen = [int(i) for i in args.only.split(",")] if args.only else range(len(CANDIDATES))
     rows = []
     for index in chosen:
-        done = subprocess.run([sys.executable, __file__, "--child", str(index)],
+        done = subprocess.run([sys.executable, __file__, "--child", str(index),
+                               "--seed", str(args.seed)],
                               capture_output=True, text=True)
         if done.returncode != 0:
             print(json.dumps(dict(candidate=index, error=done.stderr.strip()[-300:])))
