@@ -13,7 +13,8 @@ GAMMA = 0.9
 PROBE_CONFIG = qlearn.DQNConfig(
     hidden_sizes=(32,), learning_rate=3e-3, gamma=GAMMA, batch_size=32, buffer_size=2_000,
     learning_starts=200, train_period=4, num_gradient_steps=1, target_update_period=40,
-    loss="squared", epsilon_decay_steps=2_000, epsilon_end=0.2)
+    loss="squared", epsilon_decay_steps=2_000, epsilon_end=0.2,
+    norm="none", learning_rate_decay=False)  # a constant step: the probes test the targets
 
 
 def _q(env_id, obs, total_steps=8_000, config=PROBE_CONFIG):
