@@ -25,14 +25,22 @@ How each side evaluates (greedy, every ``--eval-period`` env steps and at the en
 
 * qlearn: ``num_eval_episodes=20`` at every evaluation (the final one is the final
   score). Its evaluations run inside its compiled loop and their time is included in
-  its wall. With ``--seeds N`` vmapped, one qlearn process trains all N seeds in the
-  time reported (its ``wall_s`` column is the process's wall clock, the same for every
-  seed), while each SB3 process trains one seed.
+  its wall, as is compiling: ``qlearn.train`` does not turn on the persistent
+  compilation cache, so every qlearn process compiles from scratch (cold). With
+  ``--seeds N`` vmapped, one qlearn process trains all N seeds in the time reported
+  (its ``wall_s`` column is the process's wall clock, the same for every seed), while
+  each SB3 process trains one seed.
 * SB3: 10 episodes (``evaluate_policy(deterministic=True)`` on a separate env) every
   ``--eval-period`` steps for the time to score, and 20 at the end for the final score.
   The time spent in these evaluations is measured and subtracted from SB3's wall, so
   SB3 is not charged for them. torch keeps its default thread count (here all cores of
   the machine).
+
+A preset missing from ``qlearn.presets`` is reported (``preset_missing``) and the task
+runs with qlearn's defaults instead, so the harness can be tried before the presets
+exist. ``--time-limit`` caps each child's wall (training stops, and for SB3 its final
+evaluation runs after the cap); a run it stopped says ``stopped_by_time_limit``, and its
+final score is that of its last evaluation, not of the full budget.
 
 The machine's load average (``os.getloadavg()``) is recorded at the start and end of
 every child and task: these timings are only comparable between runs on an equally
@@ -143,10 +151,9 @@ def child_qlearn(task: str, seeds: int, seed: int, eval_period: int, total_steps
         options["total_steps"] = total_steps
     if task in HOST_LOOP:
         options["loop"] = "host"
-    config, train_config = make_configs(preset=preset or None, num_seeds=seeds,
-                                               **{k: v for k, v in options.items()
-                                                  if k not in ("seeds", "out",
-                                                               "tensorboard")})
+    config, train_config = make_configs(
+        preset=preset or None, num_seeds=seeds,
+        **{k: v for k, v in options.items() if k not in ("seeds", "out", "tensorboard")})
     seen, stopped = [], None
     if time_limit:  # SIGTERM: qlearn stops after its current chunk
         timer = threading.Timer(max(0.0, time_limit - process_seconds()),
@@ -154,8 +161,8 @@ def child_qlearn(task: str, seeds: int, seed: int, eval_period: int, total_steps
         timer.daemon = True
         timer.start()
     try:
-        train(train_config=train_config, config=config, out=None, tensorboard=False,
-                     on_chunk=seen.extend)
+        train(config, train_config=train_config, out=None, tensorboard=False,
+              on_chunk=seen.extend)
     except TrainingInterrupted as stop:
         stopped = stop.step if hasattr(stop, "step") else True
     wall = process_seconds()
