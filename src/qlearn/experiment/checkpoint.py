@@ -93,6 +93,11 @@ def load(path: Path, template, data: bytes | None = None):
         raise RunFolderError(f"{path}: checkpoint does not match this run's configuration "
                              f"(missing {missing}, unexpected {extra})")
     for name, leaf in expected.items():
+        if leaf is None:  # an unused optional field (e.g. DQNState.noise_key without noise)
+            if found[name] is not None:
+                raise RunFolderError(f"{path}: checkpoint does not match this run's "
+                                     f"configuration ({name} holds a value here)")
+            continue
         got = np.asarray(found[name])
         if tuple(got.shape) != tuple(np.shape(leaf)) or got.dtype != np.dtype(leaf.dtype):
             raise RunFolderError(
