@@ -28,7 +28,7 @@ import numpy as np
 from qlearn.agents.registry import traced_hyperparams
 from qlearn.distributed import ray_runtime
 from qlearn.loops import host
-from qlearn.loops.host_replay import UniformReplay
+from qlearn.loops.host_replay import UniformReplay, cut_newest_rows
 from qlearn.replay import uniform
 
 
@@ -77,16 +77,6 @@ def _apply_jax_options(options: dict | None) -> None:
             jax.config.update(name, value)
 
 
-def _cut_newest_row(buffer: uniform.ReplayBuffer, num_envs: int) -> uniform.ReplayBuffer:
-    """Mark the newest ``num_envs`` slots ``last`` (no window continues past them); a
-    no-op on an empty buffer. The discount is untouched, so the cut bootstraps."""
-    capacity = buffer.capacity
-    index = (buffer.position - 1 - jnp.arange(num_envs)) % capacity
-    last = buffer.storage.last
-    cut = last.at[index].set(jnp.where(buffer.size > 0, True, last[index]))
-    return buffer.replace(storage=buffer.storage.replace(last=cut))
-
-
 class ReplayShard:
     """One replay service: a ring buffer per actor, acceptance, counts and back-pressure.
 
@@ -123,7 +113,7 @@ class ReplayShard:
         self.stopping = False
         self.params_version, self.params_refs = -1, None
         self._add = jax.jit(self.replay.add_window, donate_argnums=0)
-        self._cut = jax.jit(_cut_newest_row, static_argnums=1, donate_argnums=0)
+        self._cut = jax.jit(cut_newest_rows, static_argnums=1, donate_argnums=0)
         self._sample = jax.jit(self._sample_impl, static_argnums=2)
 
     # ----- actors' side ------------------------------------------------------------------

@@ -94,13 +94,14 @@ def write_run_checkpoint(out: Path, step: int, data: bytes, keep: int) -> Path:
 def load_state(trainer, path, refusal: str, data: bytes | None = None):
     """(state, header) of the full checkpoint ``path`` (or its bytes ``data``), refused
     with a RunFolderError when written for another configuration than ``trainer``'s."""
-    state, header = checkpoint.load(path, trainer.state_template(), data)
+    folder = Path(path).parent if data is None else None  # where a loop keeps its replay
+    tree, header = checkpoint.load(path, trainer.state_template(folder), data)
     expected = config_dict(algo_name(trainer.agent_config), trainer.agent_config,
                            trainer.train_config)
     if header.get("kind") != "run" or comparable(header.get("config")) != comparable(expected):
         raise RunFolderError(f"{path}: checkpoint was written for another configuration; "
                              f"{refusal}")
-    return state, header
+    return trainer.restore_state(tree, folder), header
 
 
 def drive(trainer, out=None, progress: bool = False, tensorboard: bool = True,
@@ -157,7 +158,8 @@ def drive(trainer, out=None, progress: bool = False, tensorboard: bool = True,
             header = {"kind": "run", "config": config, "step": step, "rows": rows,
                       "wall_s": wall}
             # a loop that cannot resume keeps what it can: parameters and best parameters
-            tree = state if trainer.resumable else trainer.view(state)
+            tree = trainer.checkpoint_tree(state, out / "checkpoints" if out else None) \
+                if trainer.resumable else trainer.view(state)
             data = checkpoint.dumps(tree, header)
             if out is not None:
                 saved["path"] = write_run_checkpoint(out, step, data,
@@ -190,8 +192,8 @@ def resume(run_dir: str | Path, progress: bool = False, tensorboard: bool = True
     agent_config, train_config = configs_from_dict(read_config(run_dir), run_dir)
     trainer = select.make_trainer(agent_config, train_config)
     if not trainer.resumable:
-        raise RunFolderError(f"{run_dir}: runs of the host loop cannot resume (Gymnasium "
-                             f"environment states are not saved); start a new run")
+        raise RunFolderError(f"{run_dir}: runs of {type(trainer).__name__} cannot resume; "
+                             f"start a new run")
     path = latest_checkpoint(run_dir)
     state, header = load_state(trainer, path, f"refusing to resume {run_dir} from it")
     return drive(trainer, run_dir, progress, tensorboard, on_chunk, state=state,
@@ -213,8 +215,8 @@ def run_trial(agent_config, train_config, checkpoint_data: bytes | None,
     Args:
       agent_config, train_config: validated configs (``make_configs``).
       checkpoint_data: the bytes of a full checkpoint of this configuration to continue
-        from exactly (JAX-native loop), or None to start afresh. A host-loop run
-        cannot resume and always starts afresh.
+        from, or None to start afresh (a host-loop trial's checkpoint holds its whole
+        replay).
       emit: called with each event.
       handle_signals: turn SIGINT/SIGTERM into a checkpoint and TrainingInterrupted (main
         thread only); off in a Ray worker, which Ray itself stops.

@@ -37,8 +37,9 @@ from qlearn.agents.registry import build_agent
 from qlearn.core import seeding
 from qlearn.envs import atari, gymnasium_vector, spaces
 from qlearn.errors import ConfigError, require
-from qlearn.loops import interfaces, skeleton
+from qlearn.loops import host_state, interfaces, skeleton
 from qlearn.loops.host_replay import FrameReplay, UniformReplay
+from qlearn.loops.host_state import HostState
 from qlearn.loops.train_config import TrainConfig
 from qlearn.networks.catalog import check_observation
 
@@ -81,24 +82,7 @@ def _host_counts(book: skeleton.Bookkeeping, evaluations: int) -> skeleton.Bookk
                         loss_count=0, evaluations=evaluations)
 
 
-@dataclasses.dataclass
-class HostState:
-    """A host run between iterations: device arrays (learner, replay, key), the envs'
-    host arrays and the skeleton's bookkeeping (host numbers for the counts)."""
-
-    agent: Any
-    buffer: Any
-    key: jax.Array
-    step: int
-    obs: np.ndarray  # [num_envs, *obs_shape]
-    first: np.ndarray  # [num_envs] bool: obs is the first of its episode
-    pending_reset: np.ndarray  # [num_envs] bool: NEXT_STEP mode, the next step resets
-    lives: np.ndarray | None
-    episode_return: np.ndarray  # [num_envs] raw score of the running episodes
-    book: skeleton.Bookkeeping
-
-
-class HostTrainer(interfaces.Trainer):
+class HostTrainer(host_state.HostCheckpoints, interfaces.Trainer):
     """A DQN or QT-Opt run on Gymnasium envs; see the module docstring.
 
     Args:
@@ -141,6 +125,7 @@ class HostTrainer(interfaces.Trainer):
         self._learn = jax.jit(self._learn_impl, donate_argnums=1, static_argnums=(5, 6))
         self.envs = None
         self.eval_envs = None
+        self.replay_files = None  # the incremental replay store of a run folder
 
     def _make_replay(self, replay: str):
         c = self.agent_config
@@ -186,18 +171,7 @@ class HostTrainer(interfaces.Trainer):
         """Fresh parameters, empty replay, reset envs and the held-out states."""
         c = self.train_config
         train_seed, _, heldout_seed = self._seeds()
-        if self.envs is None:
-            self.envs = (self._train_envs if self._train_envs is not None else
-                         gymnasium_vector.make_vector(self.factory, c.num_envs))
-        if self.eval_envs is None:
-            self.eval_envs = gymnasium_vector.make_vector(self.factory, c.num_eval_episodes)
-        self.autoreset_mode = gymnasium_vector.autoreset_mode(self.envs)
-        if self.autoreset_mode == gymnasium_vector.AutoresetMode.NEXT_STEP and \
-                getattr(self.agent_config, "n_step", 1) > 1 and \
-                isinstance(self.replay, UniformReplay):
-            raise ConfigError("n_step", self.agent_config.n_step,
-                              "must be 1 with a next-step-autoreset vector env (its reset "
-                              "steps break the n-step layout); use same-step autoreset")
+        self._open_envs()
         obs, info = self.envs.reset(seed=train_seed)
         key = seeding.seed_keys(c.seed, 1)[0]
         key, agent_key = jax.random.split(key)
@@ -211,7 +185,24 @@ class HostTrainer(interfaces.Trainer):
             agent=agent_state, buffer=buffer, key=key, step=0, obs=obs,
             first=np.ones(c.num_envs, bool), pending_reset=np.zeros(c.num_envs, bool),
             lives=lives, episode_return=np.zeros(c.num_envs, np.float64),
-            book=_host_counts(book, 0))
+            book=_host_counts(book, 0),
+            replay_writes=np.zeros(self.replay.num_rings(c.num_envs), np.int64))
+
+    def _open_envs(self) -> None:
+        """Build the training and evaluation vector envs (once)."""
+        c = self.train_config
+        if self.envs is None:
+            self.envs = (self._train_envs if self._train_envs is not None else
+                         gymnasium_vector.make_vector(self.factory, c.num_envs))
+        if self.eval_envs is None:
+            self.eval_envs = gymnasium_vector.make_vector(self.factory, c.num_eval_episodes)
+        self.autoreset_mode = gymnasium_vector.autoreset_mode(self.envs)
+        if self.autoreset_mode == gymnasium_vector.AutoresetMode.NEXT_STEP and \
+                getattr(self.agent_config, "n_step", 1) > 1 and \
+                isinstance(self.replay, UniformReplay):
+            raise ConfigError("n_step", self.agent_config.n_step,
+                              "must be 1 with a next-step-autoreset vector env (its reset "
+                              "steps break the n-step layout); use same-step autoreset")
 
     def random_actions(self, rng: np.random.Generator, n: int) -> np.ndarray:
         """n actions drawn uniformly from the action space with a NumPy generator."""
@@ -293,6 +284,7 @@ class HostTrainer(interfaces.Trainer):
 
     def _iteration(self, state: HostState, hyperparams) -> None:
         window = self.collect_window(state, hyperparams, self.sizes.collect_steps)
+        state.replay_writes = state.replay_writes + self.replay.slot_writes(window)
         step_before = state.step - self.sizes.iteration_steps
         learn = state.step >= self.agent_config.learning_starts
         state.agent, state.buffer, state.key, loss_sum = self._learn(
@@ -338,6 +330,8 @@ class HostTrainer(interfaces.Trainer):
         array of shape [1] (one seed).
         """
         start, num_iterations, evaluate = plan
+        if state.restored:
+            self.resume_envs(state)
         if state.step != start:
             raise ValueError(f"the chunk starts at step {start}, the state is at {state.step}")
         for _ in range(num_iterations):

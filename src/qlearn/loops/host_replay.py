@@ -8,6 +8,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from qlearn.replay import uniform
 
@@ -49,6 +50,28 @@ class UniformReplay:
     def sample(self, buffer, key):
         return self.agent.sample(buffer, key, self.num_envs)
 
+    # ----- what checkpoints need (``qlearn.loops.host_state``) ---------------------------
+    def num_rings(self, num_envs: int) -> int:
+        """Rings of slots written in order: one."""
+        return 1
+
+    def ring_shape(self, buffer) -> tuple:
+        """The buffer's leading axes that index slots: (capacity,)."""
+        return tuple(jax.tree_util.tree_leaves(buffer.storage)[0].shape[:1])
+
+    def slot_writes(self, window) -> np.ndarray:
+        """Slots a window writes into each ring [1]: its valid rows."""
+        return np.asarray([np.sum(window["valid"])], np.int64)
+
+    def cut(self, buffer, obs):
+        """End every env's trajectory where it stands (a resume): the newest row is
+        marked ``last``. Returns (buffer, slots written per ring [1]: none)."""
+        return cut_newest_rows(buffer, self.num_envs), np.zeros(1, np.int64)
+
+    def dirty_slots(self, num_envs: int) -> int:
+        """Slots per ring that ``cut`` changes in place."""
+        return num_envs
+
 
 class FrameReplay:
     """``qlearn.replay.frames`` (each frame stored once, stacks rebuilt when sampled) fed
@@ -82,6 +105,35 @@ class FrameReplay:
         transitions, continues = jax.lax.optimization_barrier(batch)
         return uniform.Window(transition(**transitions), continues)
 
+    # ----- what checkpoints need (``qlearn.loops.host_state``) ---------------------------
+    def num_rings(self, num_envs: int) -> int:
+        """Rings of slots written in order: one per env."""
+        return num_envs
+
+    def ring_shape(self, buffer) -> tuple:
+        """The buffer's leading axes that index slots: (num_envs, slots per env)."""
+        return tuple(buffer.frames.shape[:2])
+
+    def slot_writes(self, window) -> np.ndarray:
+        """Slots a window writes into each env's ring [num_envs]: one per valid row, and
+        one more where an episode ended (its final frame)."""
+        valid = np.asarray(window["valid"])
+        return (valid.sum(0) + (valid & np.asarray(window["episode_end"])).sum(0)).astype(
+            np.int64)
+
+    def cut(self, buffer, obs):
+        """End every env's trajectory where it stands (a resume; ``frames.cut``) with the
+        newest frames of ``obs`` [num_envs, stack, ...]. Returns (buffer, slots written
+        per ring [num_envs])."""
+        from qlearn.replay import frames
+
+        buffer, written = frames.cut(buffer, obs[:, -1])
+        return buffer, np.asarray(written, np.int64)
+
+    def dirty_slots(self, num_envs: int) -> int:
+        """Slots per ring that ``cut`` changes in place (the cut transition)."""
+        return 1
+
 
 def add_masked(buffer: uniform.ReplayBuffer, batch, valid) -> uniform.ReplayBuffer:
     """Add the rows of ``batch`` (leading dim n) where ``valid`` [n] holds, in order."""
@@ -93,3 +145,13 @@ def add_masked(buffer: uniform.ReplayBuffer, batch, valid) -> uniform.ReplayBuff
                                      buffer.storage, batch)
     return uniform.ReplayBuffer(storage, ((buffer.position + count) % capacity).astype(jnp.int32),
                                 jnp.minimum(buffer.size + count, capacity).astype(jnp.int32))
+
+
+def cut_newest_rows(buffer: uniform.ReplayBuffer, num_envs: int) -> uniform.ReplayBuffer:
+    """Mark the newest ``num_envs`` slots ``last`` (no window continues past them); a
+    no-op on an empty buffer. The discount is untouched, so the cut bootstraps."""
+    capacity = buffer.capacity
+    index = (buffer.position - 1 - jnp.arange(num_envs)) % capacity
+    last = buffer.storage.last
+    cut = last.at[index].set(jnp.where(buffer.size > 0, True, last[index]))
+    return buffer.replace(storage=buffer.storage.replace(last=cut))

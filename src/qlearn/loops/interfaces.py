@@ -93,7 +93,8 @@ class Trainer(abc.ABC):
     Subclasses set ``agent_config``, ``train_config``, ``agent`` (``qlearn.agents``),
     ``sizes`` (``IterationSizes``) and ``hyperparams`` (the config's traced floats), and
     provide the abstract methods. ``resumable`` says whether ``state_template`` exists
-    (a run's whole state can be checkpointed and continued exactly).
+    (a run's whole state can be checkpointed and continued: ``checkpoint_tree``,
+    ``restore_state``).
     """
 
     resumable = False
@@ -140,9 +141,23 @@ class Trainer(abc.ABC):
     def params_template(self):
         """Shapes and dtypes of the stacked ([num_seeds, ...]) parameters of this run."""
 
-    def state_template(self):
-        """Shapes and dtypes of the whole state (resumable loops only)."""
+    def state_template(self, folder=None):
+        """Shapes and dtypes of a checkpoint's tree (resumable loops only); ``folder``
+        as in ``checkpoint_tree``."""
         raise NotImplementedError(f"{type(self).__name__} runs cannot resume")
+
+    def checkpoint_tree(self, state, folder=None):
+        """The tree a checkpoint file stores for ``state`` (resumable loops only).
+
+        ``folder``: the run folder's checkpoints directory, where a loop may keep large
+        parts (the host loop's replay, written incrementally) beside the file, or None
+        (everything in the tree). Default: the state itself."""
+        return state
+
+    def restore_state(self, tree, folder=None):
+        """The state of a checkpoint's tree loaded with ``state_template(folder)``, to
+        pass to ``run``. Default: the tree itself."""
+        return tree
 
     def close(self) -> None:
         """Release environments and processes."""

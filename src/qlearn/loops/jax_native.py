@@ -341,8 +341,9 @@ class JaxNativeTrainer(interfaces.Trainer):
         keys = jax.random.split(jax.random.PRNGKey(seed), self.train_config.num_seeds)
         return jax.device_get(jax.jit(jax.vmap(self.evaluate))(params, keys))
 
-    def state_template(self):
-        """Shapes and dtypes of the vmapped state of every seed (nothing computed)."""
+    def state_template(self, folder=None):
+        """Shapes and dtypes of the vmapped state of every seed (nothing computed; the
+        whole state is in the checkpoint file, whatever ``folder``)."""
         return jax.eval_shape(jax.vmap(self.init, in_axes=(0, None)),
                               seed_keys(self.train_config), self.hyperparams)
 

@@ -158,3 +158,28 @@ def sample(buffer: FrameBuffer, key, batch_size: int, stack_size: int, length: i
     next_written = offset[:, None] + steps[None, :] + 1 <= buffer.size[env][:, None] - 2
     continues = next_written & buffer.starts[env_k, following] & ~transitions["last"]
     return transitions, continues.at[:, -1].set(False)
+
+
+def cut(buffer: FrameBuffer, final_frame):
+    """End every env's trajectory where it stands (a resumed run, whose envs restart):
+    where an env's newest slot starts a transition whose next frame is not written yet,
+    write ``final_frame[e]`` (the newest frame of its current observation, the true next
+    observation) into an extra slot that starts nothing, and mark the transition ``last``
+    (its discount is kept: the cut bootstraps, like a truncation). Envs whose episode has
+    just ended are left as they are.
+
+    Returns (buffer, slots written per env [num_envs] int32: 0 or 1).
+    """
+    num_envs, slots = buffer.starts.shape
+    envs = jnp.arange(num_envs)
+    newest = (buffer.position - 1) % slots
+    open_ = (buffer.size > 0) & buffer.starts[envs, newest]
+    here = jnp.where(open_, buffer.position, slots)  # out of range -> dropped
+    put = lambda array, index, value: array.at[envs, index].set(value, mode="drop")
+    written = open_.astype(jnp.int32)
+    return buffer.replace(
+        frames=put(buffer.frames, here, final_frame), starts=put(buffer.starts, here, False),
+        first=put(buffer.first, here, False),
+        last=put(buffer.last, jnp.where(open_, newest, slots), True),
+        position=((buffer.position + written) % slots).astype(jnp.int32),
+        size=jnp.minimum(buffer.size + written, slots).astype(jnp.int32)), written
