@@ -141,8 +141,10 @@ def test_cli_acrobot_on_the_host_loop_writes_a_run_folder(tmp_path, capsys):
     capsys.readouterr()
     assert main(["evaluate", str(out), "--episodes", "2"]) == 0
     assert "all seeds: mean" in capsys.readouterr().out
-    assert main(["train", "--resume", str(out)]) == 2
-    assert "cannot resume" in capsys.readouterr().err
+    # Resuming a finished run continues nothing and adds no row (tests/test_host_resume.py
+    # interrupts and resumes).
+    assert main(["train", "--resume", str(out), "--no-progress"]) == 0
+    assert (out / "metrics.csv").read_text().strip().splitlines() == rows
 
 
 @pytest.mark.slow

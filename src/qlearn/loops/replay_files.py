@@ -100,13 +100,15 @@ class ReplayFiles:
             new = np.minimum(writes - self.saved_writes, self.ring_size)
             full = self.slots_since_full + int(new.sum()) >= self.num_rings * self.ring_size
         count = size.astype(np.int64) if full else new
-        index = np.concatenate([
+        whole = full and bool((size == self.ring_size).all())  # every slot, in order: no copy
+        index = np.arange(self.num_rings * self.ring_size) if whole else np.concatenate([
             r * self.ring_size + (position[r] - count[r] + np.arange(count[r])) % self.ring_size
             for r in range(self.num_rings)]).astype(np.int64)
         arrays = {"index": index}
         for name, leaf in _row_leaves(state, self.ring_shape).items():
             rows = leaf.reshape((-1,) + tuple(leaf.shape[len(self.ring_shape):]))
-            arrays["leaf." + name.replace("/", ".")] = np.asarray(jax.device_get(rows[index]))
+            arrays["leaf." + name.replace("/", ".")] = np.asarray(
+                jax.device_get(rows if whole else rows[index]))
         if self.restored_step is not None:  # a dead run's files past the resumed step
             for _, _, end, path in _files(folder):
                 if end > self.restored_step:
@@ -196,7 +198,8 @@ class ReplayFiles:
 
     def _forget(self, folder: Path, step: int, keep: int) -> None:
         """Record which full file the checkpoint at ``step`` uses, and delete the files
-        that no checkpoint still present (or the ``keep`` newest) needs."""
+        that none of the ``keep`` newest checkpoints (this one included: the driver
+        deletes the older ones once it is written) needs."""
         index_path = folder / "index.json"
         try:
             uses = {int(k): v for k, v in json.loads(index_path.read_text()).items()}
@@ -204,7 +207,7 @@ class ReplayFiles:
             uses = {}
         uses[step] = self.full_step
         present = sorted({int(m.group(1)) for p in folder.parent.glob("step_*.ckpt")
-                          if (m := _STEP_FILE.search(p.name))} | {step})[-(keep + 1):]
+                          if (m := _STEP_FILE.search(p.name))} | {step})[-keep:]
         uses = {s: uses[s] for s in present if s in uses}
         if len(uses) == len(present):  # every checkpoint still present is known
             oldest = min(uses.values())
