@@ -250,11 +250,15 @@ def test_only_the_ray_runtime_module_imports_ray():
 # ----- on a local Ray instance -------------------------------------------------------------
 @pytest.fixture
 def local_ray(monkeypatch):
+    # Started from a spawned process (ray_runtime.connect): this process has JAX's
+    # threads and must not fork.
     ray = pytest.importorskip("ray")
+    from qlearn.distributed import ray_runtime
+
     monkeypatch.setenv("RAY_AUTH_MODE", "disabled")
-    ray.init(num_cpus=4, include_dashboard=False, log_to_driver=False)
+    assert ray_runtime.connect("test", "local_ray", num_cpus=4, log_to_driver=False)
     yield ray
-    ray.shutdown()
+    ray_runtime.shutdown()
 
 
 # Ape-X's actors race the learner: what the learner has seen at a given update depends on

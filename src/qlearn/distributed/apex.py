@@ -402,7 +402,7 @@ class ApexTrainer(interfaces.Trainer):
         finally:
             self.local.close()
             if self._ray_started:
-                ray_module().shutdown()
+                ray_runtime.shutdown()
                 self._ray_started = False
 
 

@@ -4,14 +4,24 @@
 ``qlearn.distributed.apex`` (distributed actors) get the module from ``require`` and
 start or join Ray through ``connect``, so both read ``--ray-address`` and Ray's
 ``RAY_ADDRESS`` the same way and both fail in one line when Ray is missing or a cluster
-does not answer.
+does not answer, and end it with ``shutdown``.
+
+A local instance is not started from this process: ``ray.init`` starts Ray's processes
+with ``subprocess`` and a ``preexec_fn``, that is a fork that runs Python in the child,
+and a process with JAX's threads must not fork (JAX warns "os.fork() was called ... will
+likely lead to a deadlock"). A new interpreter, spawned without a fork that runs Python
+(and without JAX), starts Ray's head and keeps it; this process joins it as a client.
 """
 
 from __future__ import annotations
 
+import atexit
+import json
 import os
+import select
 import socket
-import warnings
+import subprocess
+import sys
 
 from qlearn.errors import ConfigError
 
@@ -50,29 +60,84 @@ def check_address(address: str | None) -> None:
                           f"({error.strerror or error})") from None
 
 
-def connect(field: str, value, address: str | None = None, **local_options) -> bool:
+_LOCAL: dict = {}  # the process hosting this process's local Ray instance
+_START_TIMEOUT_S = 300.0
+# The host process: start Ray's head (its processes are this one's children), print the
+# address, and keep it until stdin closes (asked to stop, or the parent is gone).
+_HOST_CODE = """
+import json, sys
+import ray
+try:
+    context = ray.init(include_dashboard=False, **json.loads(sys.argv[1]))
+except Exception as error:
+    print(json.dumps({"error": f"{type(error).__name__}: {error}"}), flush=True)
+    sys.exit(1)
+print(json.dumps({"address": context.address_info["gcs_address"]}), flush=True)
+sys.stdin.read()
+ray.shutdown()
+"""
+
+
+def _start_local(field: str, value, options: dict) -> str:
+    """Start a local Ray instance in a new interpreter (``subprocess`` without a
+    ``preexec_fn``: vfork/posix_spawn then exec, no Python runs in a forked child);
+    returns its address."""
+    process = subprocess.Popen([sys.executable, "-c", _HOST_CODE, json.dumps(options)],
+                               stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    ready, _, _ = select.select([process.stdout], [], [], _START_TIMEOUT_S)
+    line = process.stdout.readline() if ready else ""
+    reply = json.loads(line) if line.startswith("{") else {"error": "no reply"}
+    if "address" not in reply:
+        process.kill()
+        process.wait()
+        raise ConfigError(field, value, f"cannot start a local Ray instance "
+                          f"({reply['error']})")
+    _LOCAL["process"] = process
+    return reply["address"]
+
+
+def shutdown() -> None:
+    """Disconnect from Ray and stop the local instance ``connect`` started, if any."""
+    ray = require("ray", "shutdown")
+    ray.shutdown()
+    process = _LOCAL.pop("process", None)
+    if process is None:
+        return
+    process.stdin.close()  # the host shuts Ray down and exits
+    try:
+        process.wait(60)
+    except subprocess.TimeoutExpired:
+        process.terminate()
+        process.wait(10)
+    process.stdout.close()
+
+
+atexit.register(lambda: _LOCAL and shutdown())
+
+
+def connect(field: str, value, address: str | None = None, log_to_driver: bool = True,
+            **local_options) -> bool:
     """Make Ray usable in this process.
 
     Already initialised: used as it is. Else join ``address`` (or ``$RAY_ADDRESS``), or
-    start a local instance with ``local_options`` (``num_cpus``, ``log_to_driver``, ...;
-    the dashboard is off). Returns True when this call initialised Ray (the caller shuts
-    it down). A cluster that cannot be reached is a one-line ConfigError.
+    start a local instance with ``local_options`` (``num_cpus``, ...; the dashboard is
+    off) in a spawned process (see the module docstring) and join it. Returns True when
+    this call connected (the caller ends it with ``shutdown``). A cluster that cannot be
+    reached is a one-line ConfigError.
     """
     ray = require(field, value)
     if ray.is_initialized():
         return False
     address = address_or_env(address)
-    with warnings.catch_warnings():
-        # Ray starts its processes with fork+exec, which is safe beside JAX's threads
-        warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
-        if address:
-            check_address(address)
-            try:
-                ray.init(address=address)
-            except (ConnectionError, RuntimeError, ValueError) as error:
-                lines = str(error).strip().splitlines()
-                raise ConfigError("ray_address", address, "cannot connect to a Ray "
-                                  f"cluster there ({lines[0] if lines else error})") from None
-        else:
-            ray.init(include_dashboard=False, **local_options)
+    if address:
+        check_address(address)
+        try:
+            ray.init(address=address, log_to_driver=log_to_driver)
+        except (ConnectionError, RuntimeError, ValueError) as error:
+            lines = str(error).strip().splitlines()
+            raise ConfigError("ray_address", address, "cannot connect to a Ray "
+                              f"cluster there ({lines[0] if lines else error})") from None
+    else:
+        ray.init(address=_start_local(field, value, local_options),
+                 log_to_driver=log_to_driver)
     return True

@@ -149,4 +149,4 @@ def run(jobs, trial_fn: Callable, on_event: Callable, on_done: Callable, *,
             ray.kill(relay)
     finally:
         if started:
-            ray.shutdown()
+            ray_runtime.shutdown()
