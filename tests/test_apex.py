@@ -339,6 +339,46 @@ def test_two_actors_and_a_learner_learn_the_known_q_of_a_two_step_probe(local_ra
     assert history[-1]["eval_return_mean"][0] == pytest.approx(1.0)
 
 
+def _probe_run(config, total_steps=4_000):
+    gamma = 0.9
+    agent = dqn.DQNConfig(gamma=gamma, hidden_sizes=(16,), batch_size=32, learning_starts=200,
+                          train_period=2, target_update_period=100)
+    train = qlearn.TrainConfig(env="TwoStepProbe", loop="host", num_envs=4,
+                               total_steps=total_steps, eval_period=total_steps // 2,
+                               num_eval_episodes=1, num_heldout_states=8)
+    trainer = apex.make_trainer(agent, train, config, env=_two_step_probe())
+    try:
+        state, history = trainer.run()
+        view = trainer.view(state)
+    finally:
+        trainer.close()
+    return trainer, view, history
+
+
+@pytest.mark.learning
+@pytest.mark.slow
+def test_lock_step_runs_depend_on_the_seed_only_and_learn_the_probe(local_ray):
+    # Lock-step: actors and learner take turns in a fixed order, so two runs are the same
+    # run bit for bit (what a free run's learner sees depends on OS scheduling), and the
+    # learning outcome is a fact of the seed, not of the machine's load.
+    config = apex.ApexConfig(num_actors=2, lock_step=True, param_sync_period=64)
+    runs = [_probe_run(config) for _ in range(2)]
+    (trainer, view, history), (_, view_again, history_again) = runs
+    for a, b in zip(jax.tree_util.tree_leaves(view.agent), jax.tree_util.tree_leaves(
+            view_again.agent)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert runs[0][0].learner_updates == runs[1][0].learner_updates
+    np.testing.assert_equal(history, history_again)
+    # Every round stores one window of each actor: 2 x 8 x 4 = 64 env steps.
+    assert int(view.step[0]) == 4_032 and int(view.step[0]) % 64 == 0
+    due = trainer._due(int(view.step[0]))
+    assert due - 4 < trainer.learner_updates <= due
+    params = jax.tree_util.tree_map(lambda x: x[0], view.agent.params)
+    q = np.asarray(trainer.agent.network.apply(params, np.array([[0.0], [1.0]], np.float32)))
+    np.testing.assert_allclose(q, [[0.9, 0.9], [1.0, 1.0]], atol=0.01)
+    assert [a["params_version"] > 0 for a in trainer.final_report["actors"]] == [True, True]
+
+
 def _dummy_window(window_steps, num_envs):
     shape = (window_steps, num_envs)
     obs = np.zeros(shape + (4,), np.float32)

@@ -98,6 +98,11 @@ class ApexConfig:
       num_replay_shards: replay actors (1 <= S <= num_actors); actor i uses shard i % S.
       max_actor_restarts: times Ray restarts a dead actor (>= 0).
       ray_address: Ray cluster to join; "": $RAY_ADDRESS if set, else a local instance.
+      lock_step: actors and learner take turns in a fixed order instead of running
+        free: each round every actor, in id order, collects one window that its shard
+        stores, then the learner does the updates due at the new count. A run then
+        depends on its seed only, not on OS scheduling (tests, debugging); no
+        parallelism between actors and learner.
     """
 
     num_actors: int = 2
@@ -112,6 +117,7 @@ class ApexConfig:
     num_replay_shards: int = 1
     max_actor_restarts: int = 3
     ray_address: str = ""
+    lock_step: bool = False
 
     def validate(self, agent_config, train_config) -> None:
         """Check the distribution options, also against the agent's and the run's;
@@ -128,6 +134,8 @@ class ApexConfig:
                 self.apex_alpha, "must be a finite number >= 0")
         require(isinstance(self.ray_address, str), "ray_address", self.ray_address,
                 "must be a string")
+        require(isinstance(self.lock_step, bool), "lock_step", self.lock_step,
+                "must be true or false")
         period = agent_config.train_period
         require(self.max_lag_steps == 0 or self.max_lag_steps >= period, "max_lag_steps",
                 self.max_lag_steps, f"must be 0 (unbounded) or >= train_period ({period}), "
@@ -224,7 +232,8 @@ class ApexTrainer(interfaces.Trainer):
                                         apex, self.shard_names[self.shard_of[i]],
                                         jax_cache_options())
                        for i in range(apex.num_actors)]
-        self.run_refs = [actor.run.remote() for actor in self.actors]
+        # Lock-step actors wait for the driver's turns (``_lock_step_round``).
+        self.run_refs = [] if apex.lock_step else [actor.run.remote() for actor in self.actors]
         return state
 
     def run_chunk(self, state: ApexState, hyperparams, plan):
@@ -240,7 +249,9 @@ class ApexTrainer(interfaces.Trainer):
         planned_end = start + num_iterations * self.sizes.iteration_steps
         end = max(planned_end, state.step)
         target = None  # updates to finish the chunk with, fixed once the end is reached
-        while True:
+        while self.apex.lock_step and state.step < planned_end:
+            self._lock_step_round(state, hyperparams)
+        while not self.apex.lock_step:
             self._check_actors()
             if target is None and (state.step >= end or self._frozen is not None):
                 if state.step >= self.train_config.total_steps:
@@ -277,6 +288,16 @@ class ApexTrainer(interfaces.Trainer):
 
     def evaluate_params(self, params, seed: int):
         return self.local.evaluate_params(params, seed)
+
+    def _lock_step_round(self, state: ApexState, hyperparams) -> None:
+        """One turn of every actor in id order (a window each, stored before the next
+        actor starts), then the learner's updates due at the new count."""
+        ray = ray_module()
+        for actor in self.actors:
+            ray.get(actor.send_window.remote())
+        self._absorb(state, ray.get([shard.stats.remote() for shard in self.shards]))
+        while self._due(state.step) - state.updates >= self.apex.updates_per_call:
+            self._learn_step(state, hyperparams)
 
     # ----- the learner -------------------------------------------------------------------
     def _due(self, step: int) -> int:
@@ -321,7 +342,7 @@ class ApexTrainer(interfaces.Trainer):
             return
         m = self.apex.updates_per_call
         # Next batches in flight while this update runs.
-        if self._due(state.step) - state.updates >= 2 * m:
+        if self._due(state.step) - state.updates >= 2 * m and not self.apex.lock_step:
             state.pending = self._request(state)
         sizes = np.asarray([stats["size"] for _, stats in replies], np.float32)
         stacked = jax.tree_util.tree_map(lambda *x: np.stack(x), *[b for b, _ in replies])
@@ -375,7 +396,8 @@ class ApexTrainer(interfaces.Trainer):
             return None
         ray = ray_module()
         total = self._freeze()
-        ready, _ = ray.wait(self.run_refs, num_returns=len(self.run_refs), timeout=30)
+        ready, _ = ray.wait(self.run_refs, num_returns=len(self.run_refs), timeout=30) \
+            if self.run_refs else ([actor.summary.remote() for actor in self.actors], [])
         summaries = []
         for ref in ready:
             try:

@@ -258,6 +258,7 @@ class Actor:
         self.params_version = -1
         self.sequence = 0
         self.sent_steps = 0
+        self.started, self.sent_at_start, self.waited = None, 0, 0.0
         self._sync_params(ray)
 
     def _sync_params(self, ray, newest=None) -> None:
@@ -269,29 +270,45 @@ class Actor:
             self.state.agent = self.state.agent.replace(params=params)
             self.params_version = version
 
+    def _ship(self):
+        """Collect one window and send it to the shard; returns (the add's reference,
+        whether a parameter pull is due)."""
+        state, before = self.state, self.state.step
+        window = self.trainer.collect_window(state, self.hyperparams, self.apex.window_steps)
+        meta = {"actor_id": self.actor_id, "incarnation": self.incarnation,
+                "sequence": self.sequence,
+                "finished_return_sum": state.book.finished_return_sum,
+                "finished_count": state.book.finished_count}
+        state.book = state.book.replace(finished_return_sum=0.0, finished_count=0)
+        ref = self.shard.add.remote(window, meta)
+        self.sequence += 1
+        self.sent_steps += state.step - before
+        period = self.apex.param_sync_period
+        return ref, state.step // period > before // period
+
+    def send_window(self) -> dict:
+        """Lock-step mode: one window, stored by the shard before this returns; then the
+        parameter pull if due (the newest published, from the add's reply)."""
+        ray = ray_module()
+        ref, sync = self._ship()
+        reply = ray.get(ref)
+        if sync:
+            self._sync_params(ray, reply.get("params"))
+        return reply
+
     def run(self) -> dict:
         """Step, ship windows and pull parameters until the run stops. Returns counts."""
         ray = ray_module()
         inflight = collections.deque()
-        state, period = self.state, self.apex.param_sync_period
         self.started, self.waited = None, 0.0
         newest = None  # (version, [ref]) of the newest parameters, from the last reply
         while True:
             if self.sequence == 1:  # timed from the first window on (compiling excluded)
                 self.started, self.sent_at_start = time.perf_counter(), self.sent_steps
                 self.waited = 0.0
-            before = state.step
-            window = self.trainer.collect_window(state, self.hyperparams,
-                                                 self.apex.window_steps)
-            meta = {"actor_id": self.actor_id, "incarnation": self.incarnation,
-                    "sequence": self.sequence,
-                    "finished_return_sum": state.book.finished_return_sum,
-                    "finished_count": state.book.finished_count}
-            state.book = state.book.replace(finished_return_sum=0.0, finished_count=0)
-            inflight.append(self.shard.add.remote(window, meta))
-            self.sequence += 1
-            self.sent_steps += state.step - before
-            if state.step // period > before // period:
+            ref, sync = self._ship()
+            inflight.append(ref)
+            if sync:
                 self._sync_params(ray, newest)
             waiting = time.perf_counter()
             while len(inflight) >= self.apex.max_inflight_windows:
