@@ -379,6 +379,52 @@ def test_lock_step_runs_depend_on_the_seed_only_and_learn_the_probe(local_ray):
     assert [a["params_version"] > 0 for a in trainer.final_report["actors"]] == [True, True]
 
 
+@pytest.mark.edge
+@pytest.mark.slow
+def test_lock_step_apex_run_resumes_from_its_checkpoint(local_ray, tmp_path):
+    import os
+    import signal
+
+    from qlearn.errors import TrainingInterrupted
+    from qlearn.experiment.driver import load_state
+
+    options = dict(env="CartPole-v1", distributed="apex", num_actors=2, lock_step=True,
+                   num_envs=4, total_steps=1_536, eval_period=512, checkpoint_period=512,
+                   learning_starts=128, num_eval_episodes=1, num_heldout_states=16)
+    whole = qlearn.train(out=tmp_path / "whole", **options)
+
+    def interrupt(rows):
+        if rows[0]["step"] >= 512:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    with pytest.raises(TrainingInterrupted):
+        qlearn.train(out=tmp_path / "cut", on_chunk=interrupt, **options)
+    # Lock-step runs are the same run up to the interruption: the same checkpoint
+    # (learner, every actor's replay, counts).
+    agent, train = qlearn.api.make_configs(**{k: v for k, v in options.items()
+                                             if k not in ("distributed", "num_actors",
+                                                          "lock_step")}, loop="host")
+    trainer = apex.make_trainer(agent, train, apex.ApexConfig(num_actors=2, lock_step=True))
+    try:
+        name = "checkpoints/step_000000000512.ckpt"
+        saved = [load_state(trainer, tmp_path / run / name, "")[0] for run in ("whole", "cut")]
+    finally:
+        trainer.close()
+    for a, b in zip(*(jax.tree_util.tree_leaves((s.agent, s.snapshots, s.step, s.updates))
+                      for s in saved)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert saved[0].step == 512 and int(saved[0].snapshots[0]["accepted_steps"]) == 512
+    resumed = qlearn.resume(tmp_path / "cut")
+    steps = [row["step"] for row in resumed.metrics]
+    assert steps == [row["step"] for row in whole.metrics] == [512, 1024, 1536]
+    rows = (tmp_path / "cut" / "metrics.csv").read_text().strip().splitlines()
+    assert len(rows) == 1 + 3
+    np.testing.assert_equal([r["eval_return_mean"] for r in resumed.metrics[:1]],
+                            [r["eval_return_mean"] for r in whole.metrics[:1]])
+    config = json.loads((tmp_path / "cut" / "config.json").read_text())
+    assert config["distributed"]["lock_step"] is True
+
+
 def _dummy_window(window_steps, num_envs):
     shape = (window_steps, num_envs)
     obs = np.zeros(shape + (4,), np.float32)

@@ -161,7 +161,7 @@ def _cmd_train(args) -> int:
     if args.resume is not None:
         if args.distributed is not None:
             raise ConfigError("distributed", args.distributed, "cannot be combined with "
-                              "--resume (distributed runs cannot resume)")
+                              "--resume (a run resumes with its own config.json)")
         config_flags = sorted({**agent_fields, **train_fields})
         if args.algo is not None:
             raise ConfigError("algo", args.algo, "cannot be combined with --resume (a run "

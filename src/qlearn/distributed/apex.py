@@ -69,6 +69,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from qlearn.distributed import ray_runtime
+from qlearn.distributed.apex_checkpoint import ApexCheckpoints, ApexState
 from qlearn.distributed.apex_workers import (Actor, ReplayShard, actor_epsilons,
                                              choose_sources, jax_cache_options, ray_module,
                                              sub_buffer_capacity)
@@ -150,21 +151,7 @@ class ApexConfig:
                 "must be 1 with distributed actors")
 
 
-@dataclasses.dataclass
-class ApexState:
-    """The driver's side of a run: the learner's arrays and the counters."""
-
-    agent: Any
-    key: jax.Array
-    step: int  # env steps of accepted windows
-    book: skeleton.Bookkeeping  # held-out states, best parameters, accumulators
-    updates: int = 0
-    published: int = 0
-    pending: Any = None  # sample requests in flight
-    last_progress: float = 0.0
-
-
-class ApexTrainer(interfaces.Trainer):
+class ApexTrainer(ApexCheckpoints, interfaces.Trainer):
     """An Ape-X run: the driver holds the learner and is an ``interfaces.Trainer`` like the
     other loops (its iteration is one window of every actor's envs), so ``Trainer.run``
     and the run driver drive it unchanged. See the module docstring.
@@ -189,6 +176,12 @@ class ApexTrainer(interfaces.Trainer):
                                          iteration_steps=apex.window_steps
                                          * train_config.num_envs)
         self.epsilons = actor_epsilons(apex.num_actors, apex.apex_epsilon, apex.apex_alpha)
+        self.capacity = sub_buffer_capacity(agent_config.buffer_size, apex.num_actors,
+                                            train_config.num_envs)
+        self.shard_of = [i % apex.num_replay_shards for i in range(apex.num_actors)]
+        self.shard_actors = [[i for i in range(apex.num_actors) if self.shard_of[i] == j]
+                             for j in range(apex.num_replay_shards)]
+        self.extra_config = {"distributed": {"kind": "apex", **dataclasses.asdict(apex)}}
         self._learn = jax.jit(self._learn_impl)
         self._update_target = jax.jit(self.agent.update_target)
         self.actors, self.shards, self.run_refs = [], [], []
@@ -200,19 +193,22 @@ class ApexTrainer(interfaces.Trainer):
     # ----- the skeleton's Trainer interface ---------------------------------------------
     def init_state(self, hyperparams) -> ApexState:
         """Start Ray (unless running), the replay shards and the actors."""
+        local = self.local.init(hyperparams)
+        state = ApexState(agent=local.agent, key=local.key, step=0, book=local.book,
+                          last_progress=time.monotonic())
+        self._start(state, hyperparams)
+        return state
+
+    def _start(self, state: ApexState, hyperparams, snapshots=None) -> None:
+        """Start Ray (unless running), the replay shards (with ``snapshots``: a
+        checkpoint's, see ``apex_checkpoint``), then the actors."""
         ray = ray_module()
         apex, c = self.apex, self.train_config
-        local = self.local.init(hyperparams)
         if ray_runtime.connect("distributed", "apex", apex.ray_address,
                                num_cpus=apex.num_actors + apex.num_replay_shards,
                                log_to_driver=False):
             self._ray_started = True
-        capacity = sub_buffer_capacity(self.agent_config.buffer_size, apex.num_actors,
-                                       c.num_envs)
         shard_cls = ray.remote(num_cpus=1, max_restarts=0)(ReplayShard)
-        self.shard_of = [i % apex.num_replay_shards for i in range(apex.num_actors)]
-        self.shard_actors = [[i for i in range(apex.num_actors) if self.shard_of[i] == j]
-                             for j in range(apex.num_replay_shards)]
         # Named, so that actors are given a name, not a handle: Ray cannot promise to
         # restart an actor whose constructor arguments live in its object store, which
         # an actor handle does (ray-project/ray#53727).
@@ -220,11 +216,13 @@ class ApexTrainer(interfaces.Trainer):
         self.shard_names = [f"qlearn-apex-{run_id}-shard-{j}"
                             for j in range(apex.num_replay_shards)]
         self.shards = [shard_cls.options(name=name).remote(
-            ids, self.agent, c.num_envs, capacity, np.asarray(local.obs[0]),
+            ids, self.agent, c.num_envs, self.capacity,
+            np.zeros(self.observation_shape, self.local.observation_dtype),
             float(hyperparams["gamma"]), jax_cache_options())
             for name, ids in zip(self.shard_names, self.shard_actors)]
-        state = ApexState(agent=local.agent, key=local.key, step=0, book=local.book,
-                          last_progress=time.monotonic())
+        if snapshots is not None:
+            ray.get([shard.restore.remote(snapshot)
+                     for shard, snapshot in zip(self.shards, snapshots)])
         self._publish(state, force=True)
         actor_cls = ray.remote(num_cpus=1, max_restarts=apex.max_actor_restarts,
                                max_task_retries=-1)(Actor)
@@ -234,7 +232,6 @@ class ApexTrainer(interfaces.Trainer):
                        for i in range(apex.num_actors)]
         # Lock-step actors wait for the driver's turns (``_lock_step_round``).
         self.run_refs = [] if apex.lock_step else [actor.run.remote() for actor in self.actors]
-        return state
 
     def run_chunk(self, state: ApexState, hyperparams, plan):
         """Learn until the counter reaches the plan's end and every update due is done,
@@ -246,6 +243,9 @@ class ApexTrainer(interfaces.Trainer):
         count.
         """
         start, num_iterations, evaluate = plan
+        if state.restored:  # a checkpoint's state: its shards, then new actors
+            self._start(state, hyperparams, state.snapshots)
+            state.restored, state.snapshots = False, None
         planned_end = start + num_iterations * self.sizes.iteration_steps
         end = max(planned_end, state.step)
         target = None  # updates to finish the chunk with, fixed once the end is reached
@@ -396,6 +396,8 @@ class ApexTrainer(interfaces.Trainer):
             return None
         ray = ray_module()
         total = self._freeze()
+        # the checkpoint written after the last chunk needs them
+        self.final_snapshots = ray.get([shard.snapshot.remote() for shard in self.shards])
         ready, _ = ray.wait(self.run_refs, num_returns=len(self.run_refs), timeout=30) \
             if self.run_refs else ([actor.summary.remote() for actor in self.actors], [])
         summaries = []
@@ -435,3 +437,9 @@ def make_trainer(agent_config, train_config, apex: ApexConfig, env=None) -> Apex
     ray_module()
     ray_runtime.check_address(ray_runtime.address_or_env(apex.ray_address))
     return ApexTrainer(agent_config, train_config, apex, env)
+
+
+def trainer_from_config(agent_config, train_config, distributed: dict) -> ApexTrainer:
+    """The Ape-X run of a run folder's config.json (its "distributed" entry)."""
+    options = {k: v for k, v in distributed.items() if k != "kind"}
+    return make_trainer(agent_config, train_config, ApexConfig(**options))

@@ -24,6 +24,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import serialization
 
 from qlearn.agents.registry import traced_hyperparams
 from qlearn.distributed import ray_runtime
@@ -75,6 +76,10 @@ def _apply_jax_options(options: dict | None) -> None:
     for name, value in (options or {}).items():
         if value is not None:
             jax.config.update(name, value)
+
+
+# A shard's counts that a checkpoint keeps (ints).
+SHARD_COUNTS = ("accepted_steps", "rejected", "dropped_at_stop", "cuts", "finished_count")
 
 
 class ReplayShard:
@@ -209,6 +214,33 @@ class ReplayShard:
                 "rejected": self.rejected, "dropped_at_stop": self.dropped_at_stop,
                 "cuts": self.cuts,
                 "incarnation": dict(self.incarnation), "size": self.size()}
+
+    # ----- checkpoints (``qlearn.distributed.apex_checkpoint``) ----------------------------
+    def snapshot(self) -> dict:
+        """What a checkpoint keeps of this shard: every actor's buffer (numpy), its
+        incarnation and next sequence number, and the counts (not the list of accepted
+        windows, which a resumed shard starts afresh)."""
+        ids = self.actor_ids
+        return {
+            "buffers": {str(a): serialization.to_state_dict(jax.device_get(self.buffers[a]))
+                        for a in ids},
+            "incarnation": {str(a): np.asarray(self.incarnation[a], np.int64) for a in ids},
+            "next_sequence": {str(a): np.asarray(self.next_sequence[a], np.int64)
+                              for a in ids},
+            **{name: np.asarray(getattr(self, name), np.int64) for name in SHARD_COUNTS},
+            "finished_return_sum": np.asarray(self.finished_return_sum, np.float64)}
+
+    def restore(self, snapshot: dict) -> None:
+        """Continue from ``snapshot``; actors that register next are new incarnations,
+        so their buffers' newest rows are cut (as after a restart)."""
+        for a in self.actor_ids:
+            buffer = serialization.from_state_dict(self.buffers[a], snapshot["buffers"][str(a)])
+            self.buffers[a] = jax.tree_util.tree_map(jnp.asarray, buffer)
+            self.incarnation[a] = int(snapshot["incarnation"][str(a)])
+            self.next_sequence[a] = int(snapshot["next_sequence"][str(a)])
+        for name in SHARD_COUNTS:
+            setattr(self, name, int(snapshot[name]))
+        self.finished_return_sum = float(snapshot["finished_return_sum"])
 
     def storage(self, actor_id: int):
         """The actor's buffer as numpy (tests)."""

@@ -96,8 +96,8 @@ def load_state(trainer, path, refusal: str, data: bytes | None = None):
     with a RunFolderError when written for another configuration than ``trainer``'s."""
     folder = Path(path).parent if data is None else None  # where a loop keeps its replay
     tree, header = checkpoint.load(path, trainer.state_template(folder), data)
-    expected = config_dict(algo_name(trainer.agent_config), trainer.agent_config,
-                           trainer.train_config)
+    expected = {**config_dict(algo_name(trainer.agent_config), trainer.agent_config,
+                              trainer.train_config), **getattr(trainer, "extra_config", {})}
     if header.get("kind") != "run" or comparable(header.get("config")) != comparable(expected):
         raise RunFolderError(f"{path}: checkpoint was written for another configuration; "
                              f"{refusal}")
@@ -129,7 +129,7 @@ def drive(trainer, out=None, progress: bool = False, tensorboard: bool = True,
     """
     agent_config, train_config = trainer.agent_config, trainer.train_config
     config = {**config_dict(algo_name(agent_config), agent_config, train_config),
-              **(extra_config or {})}
+              **(extra_config or getattr(trainer, "extra_config", {}))}
     out = Path(out) if out is not None else None
     writer = RunWriter(out, config, tensorboard, rows) if out is not None else None
     rows = list(rows or [])
@@ -189,15 +189,24 @@ def resume(run_dir: str | Path, progress: bool = False, tensorboard: bool = True
     """Continue a run from its newest full checkpoint, exactly as if never interrupted
     (``qlearn.api.resume``)."""
     run_dir = Path(run_dir)
-    agent_config, train_config = configs_from_dict(read_config(run_dir), run_dir)
-    trainer = select.make_trainer(agent_config, train_config)
-    if not trainer.resumable:
-        raise RunFolderError(f"{run_dir}: runs of {type(trainer).__name__} cannot resume; "
-                             f"start a new run")
+    config = read_config(run_dir)
+    agent_config, train_config = configs_from_dict(config, run_dir)
     path = latest_checkpoint(run_dir)
-    state, header = load_state(trainer, path, f"refusing to resume {run_dir} from it")
-    return drive(trainer, run_dir, progress, tensorboard, on_chunk, state=state,
-                 rows=header["rows"], wall_offset=header["wall_s"])
+    if "distributed" in config:  # an Ape-X run: its actors and shards start again
+        from qlearn.distributed import apex
+
+        trainer = apex.trainer_from_config(agent_config, train_config, config["distributed"])
+    else:
+        trainer = select.make_trainer(agent_config, train_config)
+    try:
+        if not trainer.resumable:
+            raise RunFolderError(f"{run_dir}: runs of {type(trainer).__name__} cannot "
+                                 f"resume; start a new run")
+        state, header = load_state(trainer, path, f"refusing to resume {run_dir} from it")
+        return drive(trainer, run_dir, progress, tensorboard, on_chunk, state=state,
+                     rows=header["rows"], wall_offset=header["wall_s"])
+    finally:
+        trainer.close()
 
 
 def run_trial(agent_config, train_config, checkpoint_data: bytes | None,

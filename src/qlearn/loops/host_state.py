@@ -69,9 +69,7 @@ def to_tree(state: HostState, buffer_tree=None) -> dict:
     """The checkpoint tree of ``state`` (arrays only; no env objects).
 
     ``buffer_tree``: what stands for the replay (default: the buffer itself)."""
-    book = {name: _number(getattr(state.book, name), dtype)
-            for name, dtype in _BOOK_NUMBERS.items()}
-    book.update(heldout_obs=state.book.heldout_obs, best_params=state.book.best_params)
+    book = book_tree(state.book)
     if state.lives is None:
         lives = np.zeros(np.shape(state.first), np.int64)
     else:
@@ -87,6 +85,27 @@ def to_tree(state: HostState, buffer_tree=None) -> dict:
         "replay_writes": state.replay_writes}
 
 
+def book_tree(book: skeleton.Bookkeeping) -> dict:
+    """The bookkeeping (host numbers for the counts) as a tree of arrays."""
+    tree = {name: _number(getattr(book, name), dtype) for name, dtype in _BOOK_NUMBERS.items()}
+    tree.update(heldout_obs=book.heldout_obs,
+                best_params=serialization.to_state_dict(book.best_params))
+    return tree
+
+
+def book_from_tree(template: skeleton.Bookkeeping, tree: dict) -> skeleton.Bookkeeping:
+    """``book_tree`` back: arrays on the device, Python numbers for the counts."""
+    best = serialization.from_state_dict(template.best_params, tree["best_params"])
+    return skeleton.Bookkeeping(
+        heldout_obs=jnp.asarray(tree["heldout_obs"]),
+        best_params=jax.tree_util.tree_map(jnp.asarray, best),
+        best_eval_return=jnp.float32(tree["best_eval_return"]),
+        finished_return_sum=float(tree["finished_return_sum"]),
+        finished_count=int(tree["finished_count"]),
+        loss_sum=np.float32(tree["loss_sum"]), loss_count=int(tree["loss_count"]),
+        evaluations=int(tree["evaluations"]))
+
+
 def from_tree(template: HostState, tree: dict, buffer=None) -> HostState:
     """The HostState of a checkpoint tree (``restored`` set), on the device where it
     computes; ``buffer``: the replay when it was kept beside the tree."""
@@ -94,16 +113,7 @@ def from_tree(template: HostState, tree: dict, buffer=None) -> HostState:
     agent = device(serialization.from_state_dict(template.agent, tree["agent"]))
     if buffer is None:
         buffer = device(serialization.from_state_dict(template.buffer, tree["buffer"]))
-    book_tree = tree["book"]
-    book = skeleton.Bookkeeping(
-        heldout_obs=jnp.asarray(book_tree["heldout_obs"]),
-        best_params=device(serialization.from_state_dict(template.book.best_params,
-                                                         book_tree["best_params"])),
-        best_eval_return=jnp.float32(book_tree["best_eval_return"]),
-        finished_return_sum=float(book_tree["finished_return_sum"]),
-        finished_count=int(book_tree["finished_count"]),
-        loss_sum=np.float32(book_tree["loss_sum"]), loss_count=int(book_tree["loss_count"]),
-        evaluations=int(book_tree["evaluations"]))
+    book = book_from_tree(template.book, tree["book"])
     return HostState(
         agent=agent, buffer=buffer, key=jnp.asarray(tree["key"]), step=int(tree["step"]),
         obs=np.asarray(tree["obs"]), first=np.asarray(tree["first"], bool),
