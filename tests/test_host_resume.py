@@ -303,3 +303,27 @@ def test_frame_run_driven_resumes_to_the_end(tmp_path):
     finally:
         fresh.close()
     assert [row["step"] for row in result.metrics] == [40, 80, 120]
+
+
+@pytest.mark.edge
+def test_checkpoint_bytes_without_a_folder_hold_the_whole_replay(tmp_path):
+    # A sweep trial streams its checkpoints as bytes (no run folder): the replay is in
+    # the file itself, and the bytes restore the state exactly.
+    trainer = _frame_trainer()
+    sent = []
+    try:
+        drive(trainer, None, tensorboard=False,
+              checkpoint_sink=lambda step, data: sent.append((step, data)))
+    finally:
+        trainer.close()
+    step, data = sent[1]
+    assert step == 40 and not (tmp_path / "replay").exists()
+    fresh = _frame_trainer()
+    try:
+        state, header = load_state(fresh, "checkpoint", "", data)
+        assert state.step == 40 and header["step"] == 40
+        assert int(np.asarray(state.buffer.size).sum()) > 0
+        tree, _ = checkpoint.load("checkpoint", fresh.state_template(), data)
+        _assert_trees_equal(host_state.to_tree(state), tree)
+    finally:
+        fresh.close()
