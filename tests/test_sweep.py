@@ -7,7 +7,6 @@ import math
 import shutil
 import socket
 import sys
-import warnings
 
 import numpy as np
 import pytest
@@ -207,12 +206,14 @@ def local_sweep(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def ray_instance():
+    # Started from a new interpreter (ray_runtime.connect): ray.init here would fork this
+    # process, which has JAX's threads, with a Python preexec_fn.
     ray = pytest.importorskip("ray")
-    with warnings.catch_warnings():  # Ray's fork+exec beside JAX's threads is safe
-        warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
-        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    from qlearn.distributed import ray_runtime
+
+    assert ray_runtime.connect("test", "ray_instance", num_cpus=2, log_to_driver=False)
     yield ray
-    ray.shutdown()
+    ray_runtime.shutdown()
 
 
 @pytest.mark.edge
