@@ -82,6 +82,9 @@ def _start_local(field: str, value, options: dict) -> str:
     """Start a local Ray instance in a new interpreter (``subprocess`` without a
     ``preexec_fn``: vfork/posix_spawn then exec, no Python runs in a forked child);
     returns its address."""
+    # The client is another process than the head: Ray's token authentication would
+    # refuse it; a local instance this process owns runs without (unless asked for).
+    os.environ.setdefault("RAY_AUTH_MODE", "disabled")
     process = subprocess.Popen([sys.executable, "-c", _HOST_CODE, json.dumps(options)],
                                stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     ready, _, _ = select.select([process.stdout], [], [], _START_TIMEOUT_S)
