@@ -250,11 +250,15 @@ def test_only_the_ray_runtime_module_imports_ray():
 # ----- on a local Ray instance -------------------------------------------------------------
 @pytest.fixture
 def local_ray(monkeypatch):
+    # Started from a spawned process (ray_runtime.connect): this process has JAX's
+    # threads and must not fork.
     ray = pytest.importorskip("ray")
+    from qlearn.distributed import ray_runtime
+
     monkeypatch.setenv("RAY_AUTH_MODE", "disabled")
-    ray.init(num_cpus=4, include_dashboard=False, log_to_driver=False)
+    assert ray_runtime.connect("test", "local_ray", num_cpus=4, log_to_driver=False)
     yield ray
-    ray.shutdown()
+    ray_runtime.shutdown()
 
 
 # Ape-X's actors race the learner: what the learner has seen at a given update depends on
@@ -333,6 +337,92 @@ def test_two_actors_and_a_learner_learn_the_known_q_of_a_two_step_probe(local_ra
     q = np.asarray(trainer.agent.network.apply(params, np.array([[0.0], [1.0]], np.float32)))
     np.testing.assert_allclose(q, [[gamma, gamma], [1.0, 1.0]], atol=0.01)
     assert history[-1]["eval_return_mean"][0] == pytest.approx(1.0)
+
+
+def _probe_run(config, total_steps=4_000):
+    gamma = 0.9
+    agent = dqn.DQNConfig(gamma=gamma, hidden_sizes=(16,), batch_size=32, learning_starts=200,
+                          train_period=2, target_update_period=100)
+    train = qlearn.TrainConfig(env="TwoStepProbe", loop="host", num_envs=4,
+                               total_steps=total_steps, eval_period=total_steps // 2,
+                               num_eval_episodes=1, num_heldout_states=8)
+    trainer = apex.make_trainer(agent, train, config, env=_two_step_probe())
+    try:
+        state, history = trainer.run()
+        view = trainer.view(state)
+    finally:
+        trainer.close()
+    return trainer, view, history
+
+
+@pytest.mark.learning
+@pytest.mark.slow
+def test_lock_step_runs_depend_on_the_seed_only_and_learn_the_probe(local_ray):
+    # Lock-step: actors and learner take turns in a fixed order, so two runs are the same
+    # run bit for bit (what a free run's learner sees depends on OS scheduling), and the
+    # learning outcome is a fact of the seed, not of the machine's load.
+    config = apex.ApexConfig(num_actors=2, lock_step=True, param_sync_period=64)
+    runs = [_probe_run(config) for _ in range(2)]
+    (trainer, view, history), (_, view_again, history_again) = runs
+    for a, b in zip(jax.tree_util.tree_leaves(view.agent), jax.tree_util.tree_leaves(
+            view_again.agent)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert runs[0][0].learner_updates == runs[1][0].learner_updates
+    np.testing.assert_equal(history, history_again)
+    # Every round stores one window of each actor: 2 x 8 x 4 = 64 env steps.
+    assert int(view.step[0]) == 4_032 and int(view.step[0]) % 64 == 0
+    due = trainer._due(int(view.step[0]))
+    assert due - 4 < trainer.learner_updates <= due
+    params = jax.tree_util.tree_map(lambda x: x[0], view.agent.params)
+    q = np.asarray(trainer.agent.network.apply(params, np.array([[0.0], [1.0]], np.float32)))
+    np.testing.assert_allclose(q, [[0.9, 0.9], [1.0, 1.0]], atol=0.01)
+    assert [a["params_version"] > 0 for a in trainer.final_report["actors"]] == [True, True]
+
+
+@pytest.mark.edge
+@pytest.mark.slow
+def test_lock_step_apex_run_resumes_from_its_checkpoint(local_ray, tmp_path):
+    import os
+    import signal
+
+    from qlearn.errors import TrainingInterrupted
+    from qlearn.experiment.driver import load_state
+
+    options = dict(env="CartPole-v1", distributed="apex", num_actors=2, lock_step=True,
+                   num_envs=4, total_steps=1_536, eval_period=512, checkpoint_period=512,
+                   learning_starts=128, num_eval_episodes=1, num_heldout_states=16)
+    whole = qlearn.train(out=tmp_path / "whole", **options)
+
+    def interrupt(rows):
+        if rows[0]["step"] >= 512:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    with pytest.raises(TrainingInterrupted):
+        qlearn.train(out=tmp_path / "cut", on_chunk=interrupt, **options)
+    # Lock-step runs are the same run up to the interruption: the same checkpoint
+    # (learner, every actor's replay, counts).
+    agent, train = qlearn.api.make_configs(**{k: v for k, v in options.items()
+                                             if k not in ("distributed", "num_actors",
+                                                          "lock_step")}, loop="host")
+    trainer = apex.make_trainer(agent, train, apex.ApexConfig(num_actors=2, lock_step=True))
+    try:
+        name = "checkpoints/step_000000000512.ckpt"
+        saved = [load_state(trainer, tmp_path / run / name, "")[0] for run in ("whole", "cut")]
+    finally:
+        trainer.close()
+    for a, b in zip(*(jax.tree_util.tree_leaves((s.agent, s.snapshots, s.step, s.updates))
+                      for s in saved)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert saved[0].step == 512 and int(saved[0].snapshots[0]["accepted_steps"]) == 512
+    resumed = qlearn.resume(tmp_path / "cut")
+    steps = [row["step"] for row in resumed.metrics]
+    assert steps == [row["step"] for row in whole.metrics] == [512, 1024, 1536]
+    rows = (tmp_path / "cut" / "metrics.csv").read_text().strip().splitlines()
+    assert len(rows) == 1 + 3
+    np.testing.assert_equal([r["eval_return_mean"] for r in resumed.metrics[:1]],
+                            [r["eval_return_mean"] for r in whole.metrics[:1]])
+    config = json.loads((tmp_path / "cut" / "config.json").read_text())
+    assert config["distributed"]["lock_step"] is True
 
 
 def _dummy_window(window_steps, num_envs):

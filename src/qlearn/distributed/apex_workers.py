@@ -24,11 +24,12 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import serialization
 
 from qlearn.agents.registry import traced_hyperparams
 from qlearn.distributed import ray_runtime
 from qlearn.loops import host
-from qlearn.loops.host_replay import UniformReplay
+from qlearn.loops.host_replay import UniformReplay, cut_newest_rows
 from qlearn.replay import uniform
 
 
@@ -77,14 +78,8 @@ def _apply_jax_options(options: dict | None) -> None:
             jax.config.update(name, value)
 
 
-def _cut_newest_row(buffer: uniform.ReplayBuffer, num_envs: int) -> uniform.ReplayBuffer:
-    """Mark the newest ``num_envs`` slots ``last`` (no window continues past them); a
-    no-op on an empty buffer. The discount is untouched, so the cut bootstraps."""
-    capacity = buffer.capacity
-    index = (buffer.position - 1 - jnp.arange(num_envs)) % capacity
-    last = buffer.storage.last
-    cut = last.at[index].set(jnp.where(buffer.size > 0, True, last[index]))
-    return buffer.replace(storage=buffer.storage.replace(last=cut))
+# A shard's counts that a checkpoint keeps (ints).
+SHARD_COUNTS = ("accepted_steps", "rejected", "dropped_at_stop", "cuts", "finished_count")
 
 
 class ReplayShard:
@@ -123,7 +118,7 @@ class ReplayShard:
         self.stopping = False
         self.params_version, self.params_refs = -1, None
         self._add = jax.jit(self.replay.add_window, donate_argnums=0)
-        self._cut = jax.jit(_cut_newest_row, static_argnums=1, donate_argnums=0)
+        self._cut = jax.jit(cut_newest_rows, static_argnums=1, donate_argnums=0)
         self._sample = jax.jit(self._sample_impl, static_argnums=2)
 
     # ----- actors' side ------------------------------------------------------------------
@@ -220,6 +215,33 @@ class ReplayShard:
                 "cuts": self.cuts,
                 "incarnation": dict(self.incarnation), "size": self.size()}
 
+    # ----- checkpoints (``qlearn.distributed.apex_checkpoint``) ----------------------------
+    def snapshot(self) -> dict:
+        """What a checkpoint keeps of this shard: every actor's buffer (numpy), its
+        incarnation and next sequence number, and the counts (not the list of accepted
+        windows, which a resumed shard starts afresh)."""
+        ids = self.actor_ids
+        return {
+            "buffers": {str(a): serialization.to_state_dict(jax.device_get(self.buffers[a]))
+                        for a in ids},
+            "incarnation": {str(a): np.asarray(self.incarnation[a], np.int64) for a in ids},
+            "next_sequence": {str(a): np.asarray(self.next_sequence[a], np.int64)
+                              for a in ids},
+            **{name: np.asarray(getattr(self, name), np.int64) for name in SHARD_COUNTS},
+            "finished_return_sum": np.asarray(self.finished_return_sum, np.float64)}
+
+    def restore(self, snapshot: dict) -> None:
+        """Continue from ``snapshot``; actors that register next are new incarnations,
+        so their buffers' newest rows are cut (as after a restart)."""
+        for a in self.actor_ids:
+            buffer = serialization.from_state_dict(self.buffers[a], snapshot["buffers"][str(a)])
+            self.buffers[a] = jax.tree_util.tree_map(jnp.asarray, buffer)
+            self.incarnation[a] = int(snapshot["incarnation"][str(a)])
+            self.next_sequence[a] = int(snapshot["next_sequence"][str(a)])
+        for name in SHARD_COUNTS:
+            setattr(self, name, int(snapshot[name]))
+        self.finished_return_sum = float(snapshot["finished_return_sum"])
+
     def storage(self, actor_id: int):
         """The actor's buffer as numpy (tests)."""
         return jax.device_get(self.buffers[actor_id])
@@ -268,6 +290,7 @@ class Actor:
         self.params_version = -1
         self.sequence = 0
         self.sent_steps = 0
+        self.started, self.sent_at_start, self.waited = None, 0, 0.0
         self._sync_params(ray)
 
     def _sync_params(self, ray, newest=None) -> None:
@@ -279,29 +302,45 @@ class Actor:
             self.state.agent = self.state.agent.replace(params=params)
             self.params_version = version
 
+    def _ship(self):
+        """Collect one window and send it to the shard; returns (the add's reference,
+        whether a parameter pull is due)."""
+        state, before = self.state, self.state.step
+        window = self.trainer.collect_window(state, self.hyperparams, self.apex.window_steps)
+        meta = {"actor_id": self.actor_id, "incarnation": self.incarnation,
+                "sequence": self.sequence,
+                "finished_return_sum": state.book.finished_return_sum,
+                "finished_count": state.book.finished_count}
+        state.book = state.book.replace(finished_return_sum=0.0, finished_count=0)
+        ref = self.shard.add.remote(window, meta)
+        self.sequence += 1
+        self.sent_steps += state.step - before
+        period = self.apex.param_sync_period
+        return ref, state.step // period > before // period
+
+    def send_window(self) -> dict:
+        """Lock-step mode: one window, stored by the shard before this returns; then the
+        parameter pull if due (the newest published, from the add's reply)."""
+        ray = ray_module()
+        ref, sync = self._ship()
+        reply = ray.get(ref)
+        if sync:
+            self._sync_params(ray, reply.get("params"))
+        return reply
+
     def run(self) -> dict:
         """Step, ship windows and pull parameters until the run stops. Returns counts."""
         ray = ray_module()
         inflight = collections.deque()
-        state, period = self.state, self.apex.param_sync_period
         self.started, self.waited = None, 0.0
         newest = None  # (version, [ref]) of the newest parameters, from the last reply
         while True:
             if self.sequence == 1:  # timed from the first window on (compiling excluded)
                 self.started, self.sent_at_start = time.perf_counter(), self.sent_steps
                 self.waited = 0.0
-            before = state.step
-            window = self.trainer.collect_window(state, self.hyperparams,
-                                                 self.apex.window_steps)
-            meta = {"actor_id": self.actor_id, "incarnation": self.incarnation,
-                    "sequence": self.sequence,
-                    "finished_return_sum": state.book.finished_return_sum,
-                    "finished_count": state.book.finished_count}
-            state.book = state.book.replace(finished_return_sum=0.0, finished_count=0)
-            inflight.append(self.shard.add.remote(window, meta))
-            self.sequence += 1
-            self.sent_steps += state.step - before
-            if state.step // period > before // period:
+            ref, sync = self._ship()
+            inflight.append(ref)
+            if sync:
                 self._sync_params(ray, newest)
             waiting = time.perf_counter()
             while len(inflight) >= self.apex.max_inflight_windows:

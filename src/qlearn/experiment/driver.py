@@ -119,13 +119,14 @@ def write_run_checkpoint(out: Path, step: int, data: bytes, keep: int) -> Path:
 def load_state(trainer, path, refusal: str, data: bytes | None = None):
     """(state, header) of the full checkpoint ``path`` (or its bytes ``data``), refused
     with a RunFolderError when written for another configuration than ``trainer``'s."""
-    state, header = checkpoint.load(path, trainer.state_template(), data)
-    expected = config_dict(algo_name(trainer.agent_config), trainer.agent_config,
-                           trainer.train_config)
+    folder = Path(path).parent if data is None else None  # where a loop keeps its replay
+    tree, header = checkpoint.load(path, trainer.state_template(folder), data)
+    expected = {**config_dict(algo_name(trainer.agent_config), trainer.agent_config,
+                              trainer.train_config), **getattr(trainer, "extra_config", {})}
     if header.get("kind") != "run" or comparable(header.get("config")) != comparable(expected):
         raise RunFolderError(f"{path}: checkpoint was written for another configuration; "
                              f"{refusal}")
-    return state, header
+    return trainer.restore_state(tree, folder), header
 
 
 def drive(trainer, out=None, progress: bool = False, tensorboard: bool = True,
@@ -182,7 +183,7 @@ def _drive(trainer, out, progress, tensorboard, on_chunk, state, rows, wall_offs
     if state is None and not resuming:
         warn_cannot_learn(agent_config, train_config)
     config = {**config_dict(algo_name(agent_config), agent_config, train_config),
-              **(extra_config or {})}
+              **(extra_config or getattr(trainer, "extra_config", {}))}
     out = Path(out) if out is not None else None
     writer = RunWriter(out, config, tensorboard, rows) if out is not None else None
     rows = list(rows or [])
@@ -211,7 +212,8 @@ def _drive(trainer, out, progress, tensorboard, on_chunk, state, rows, wall_offs
             header = {"kind": "run", "config": config, "step": step, "rows": rows,
                       "wall_s": wall}
             # a loop that cannot resume keeps what it can: parameters and best parameters
-            tree = state if trainer.resumable else trainer.view(state)
+            tree = trainer.checkpoint_tree(state, out / "checkpoints" if out else None) \
+                if trainer.resumable else trainer.view(state)
             data = checkpoint.dumps(tree, header)
             if out is not None:
                 saved["path"] = write_run_checkpoint(out, step, data,
@@ -245,24 +247,34 @@ def resume(run_dir: str | Path, progress: bool = False, tensorboard: bool = True
     """Continue a run from its newest full checkpoint, exactly as if never interrupted
     (``qlearn.api.resume``)."""
     run_dir = Path(run_dir)
-    agent_config, train_config = configs_from_dict(read_config(run_dir), run_dir)
-    trainer = select.make_trainer(agent_config, train_config)
-    with hold(run_dir):
-        found = checkpoint_files(run_dir)
-        if not found and not is_finished(run_dir):
-            # it stopped before its first checkpoint: start it as a fresh run would
-            return drive(trainer, run_dir, progress, tensorboard, on_chunk, resuming=True)
-        if not trainer.resumable:
-            raise RunFolderError(f"{run_dir}: runs of the host loop cannot resume (Gymnasium "
-                                 f"environment states are not saved); start a new run")
-        refusal = f"refusing to resume {run_dir} from it"
-        loaded = newest_intact(reversed(found), lambda path: load_state(trainer, path, refusal))
-        if loaded is None:
-            raise RunFolderError(f"{run_dir}: no intact checkpoint to resume from")
-        path, (state, header) = loaded
-        return drive(trainer, run_dir, progress, tensorboard, on_chunk, state=state,
-                     rows=header["rows"], wall_offset=header["wall_s"], resuming=True,
-                     resumed_from=path)
+    config = read_config(run_dir)
+    agent_config, train_config = configs_from_dict(config, run_dir)
+    if "distributed" in config:  # an Ape-X run: its actors and shards start again
+        from qlearn.distributed import apex
+
+        trainer = apex.trainer_from_config(agent_config, train_config, config["distributed"])
+    else:
+        trainer = select.make_trainer(agent_config, train_config)
+    try:
+        with hold(run_dir):
+            found = checkpoint_files(run_dir)
+            if not found and not is_finished(run_dir):
+                # it stopped before its first checkpoint: start it as a fresh run would
+                return drive(trainer, run_dir, progress, tensorboard, on_chunk, resuming=True)
+            if not trainer.resumable:
+                raise RunFolderError(f"{run_dir}: runs of {type(trainer).__name__} cannot "
+                                     f"resume; start a new run")
+            refusal = f"refusing to resume {run_dir} from it"
+            loaded = newest_intact(reversed(found),
+                                   lambda path: load_state(trainer, path, refusal))
+            if loaded is None:
+                raise RunFolderError(f"{run_dir}: no intact checkpoint to resume from")
+            path, (state, header) = loaded
+            return drive(trainer, run_dir, progress, tensorboard, on_chunk, state=state,
+                         rows=header["rows"], wall_offset=header["wall_s"], resuming=True,
+                         resumed_from=path)
+    finally:
+        trainer.close()
 
 
 def run_trial(agent_config, train_config, checkpoint_data: bytes | None,
@@ -280,8 +292,8 @@ def run_trial(agent_config, train_config, checkpoint_data: bytes | None,
     Args:
       agent_config, train_config: validated configs (``make_configs``).
       checkpoint_data: the bytes of a full checkpoint of this configuration to continue
-        from exactly (JAX-native loop), or None to start afresh. A host-loop run
-        cannot resume and always starts afresh.
+        from, or None to start afresh (a host-loop trial's checkpoint holds its whole
+        replay).
       emit: called with each event.
       handle_signals: turn SIGINT/SIGTERM into a checkpoint and TrainingInterrupted (main
         thread only); off in a Ray worker, which Ray itself stops.
