@@ -27,12 +27,16 @@ import time
 from pathlib import Path
 
 CORRECTIONS = ("none", "retrace", "peng_q_lambda", "tree_backup")
-# Settings per environment: qlearn's defaults on CartPole; on Breakout-MinAtar the
-# README's Figure 4 settings (an MLP on the flattened 10x10x4 frames).
+# Settings per environment: qlearn's defaults as they were when the published tables
+# were measured (before issue 15's sweep: no norm, a constant step size, lr 1e-2, target
+# copy every 400 env steps) on CartPole; on Breakout-MinAtar the Figure 4 settings (an MLP
+# on the flattened 10x10x4 frames) on the same base.
+MEASURED_WITH = dict(norm="none", learning_rate_decay=False, learning_rate=1e-2,
+                     target_update_period=400)
 ENVS = {
-    "CartPole-v1": dict(agent={}, total_steps=100_000, eval_period=5_000),
-    "Breakout-MinAtar": dict(agent=dict(learning_rate=1e-3, buffer_size=100_000,
-                                        epsilon_decay_steps=100_000),
+    "CartPole-v1": dict(agent=dict(MEASURED_WITH), total_steps=100_000, eval_period=5_000),
+    "Breakout-MinAtar": dict(agent=dict(MEASURED_WITH, learning_rate=1e-3,
+                                        buffer_size=100_000, epsilon_decay_steps=100_000),
                              total_steps=400_000, eval_period=10_000),
 }
 

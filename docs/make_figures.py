@@ -274,8 +274,11 @@ def figure4_minatar():
     (buffer 100k, epsilon over 100k steps, lr 1e-3), 5 seeds, 400k env steps."""
     import qlearn
 
+    # the base of the published run: the defaults before issue 15's sweep (no norm,
+    # constant step size, target copy every 400 env steps)
     config = qlearn.DQNConfig(buffer_size=100_000, epsilon_decay_steps=100_000,
-                              learning_rate=1e-3)
+                              learning_rate=1e-3, norm="none", learning_rate_decay=False,
+                              target_update_period=400)
     _figure4("Breakout-MinAtar", config, "DQN (MLP), lr 1e-3, buffer 100k",
              "figure4_breakout_minatar.png", total_steps=400_000, eval_period=10_000)
 
@@ -300,8 +303,8 @@ def multistep_cartpole():
 
 def multistep_minatar():
     """Benchmarks page: n-step targets and corrections on Breakout-MinAtar (Figure 4's
-    MLP settings), 5 seeds each, 400k env steps, the table's run (over 30 CPU-minutes)."""
-    _multistep("Breakout-MinAtar", "multistep_breakout_minatar.png", "--seeds", "5")
+    MLP settings), 2 seeds each (the table has 5), 400k env steps (about 15 CPU-minutes)."""
+    _multistep("Breakout-MinAtar", "multistep_breakout_minatar.png", "--seeds", "2")
 
 
 FIGURES = {f.__name__: f for f in (gridworld, exploration, dqn, double_dqn, n_step,
