@@ -346,3 +346,15 @@ def test_host_loop_learns_with_every_part_and_reprioritises():
     leaves = np.asarray(state.buffer.tree.leaves())[:192]
     # windows whose last steps are written hold a priority; updated ones differ from 1
     assert (leaves > 0).sum() == 192 - 2 * 4 and len(np.unique(leaves[leaves > 0])) > 1
+
+
+@pytest.mark.edge
+def test_apex_refuses_prioritized_replay_in_one_line():
+    from qlearn.distributed.apex import ApexConfig
+    from qlearn.errors import ConfigError
+    from qlearn.loops.train_config import TrainConfig
+
+    with pytest.raises(ConfigError, match="prioritized_replay") as refused:
+        ApexConfig().validate(qlearn.DQNConfig(prioritized_replay=True), TrainConfig())
+    assert "\n" not in str(refused.value)
+    ApexConfig().validate(qlearn.DQNConfig(), TrainConfig())  # uniform replay is fine
