@@ -472,7 +472,8 @@ def test_target_epsilon_makes_the_target_policy_epsilon_greedy():
 OFF_POLICY = qlearn.DQNConfig(
     hidden_sizes=(32,), learning_rate=1e-3, gamma=0.9, batch_size=128, buffer_size=2_000,
     learning_starts=200, train_period=4, target_update_period=40, loss="squared",
-    epsilon_schedule="constant", epsilon_start=0.5, n_step=2, td_lambda=0.5)
+    epsilon_schedule="constant", epsilon_start=0.5, n_step=2, td_lambda=0.5,
+    norm="none", learning_rate_decay=False)  # a constant step: these test the targets
 
 
 def _off_policy_q(corrections):
