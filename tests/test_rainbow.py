@@ -282,7 +282,11 @@ def test_dueling_learns_reward_by_action():
 
 ALL_PARTS = dict(dueling=True, prioritized_replay=True, distributional=True, noisy_nets=True,
                  n_step=3, epsilon_start=0.0, epsilon_end=0.0, num_atoms=51, v_min=0.0,
-                 v_max=100.0, priority_exponent=0.5)
+                 v_max=100.0, priority_exponent=0.5,
+                 # the base this was measured on (500, 500 at 50k): the defaults before
+                 # issue 15's sweep, without norm and with a constant step size
+                 norm="none", learning_rate_decay=False, learning_rate=1e-2,
+                 target_update_period=400)
 
 
 @pytest.mark.edge
