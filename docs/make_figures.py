@@ -262,11 +262,15 @@ def _figure4(env: str, config, label: str, out: str, **options) -> None:
 
 def figure4_cartpole():
     """Benchmarks page: Mnih et al. (2013) Figure 4 at CPU scale, DQN with the defaults
-    on CartPole-v1, 5 seeds, 100k env steps (greedy evaluation every 2k)."""
+    as they were before issue 15's sweep on CartPole-v1, 5 seeds, 100k env steps (greedy
+    evaluation every 2k)."""
     import qlearn
 
-    _figure4("CartPole-v1", qlearn.DQNConfig(), "DQN, defaults", "figure4_cartpole.png",
-             total_steps=100_000, eval_period=2_000)
+    # the defaults before issue 15's sweep (the published figure's; its text reads it)
+    config = qlearn.DQNConfig(norm="none", learning_rate_decay=False, learning_rate=1e-2,
+                              target_update_period=400)
+    _figure4("CartPole-v1", config, "DQN, the defaults before Dec 2026 (lr 1e-2 constant)",
+             "figure4_cartpole.png", total_steps=100_000, eval_period=2_000)
 
 
 def figure4_minatar():

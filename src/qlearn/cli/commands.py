@@ -298,8 +298,11 @@ def _cmd_sweep(args) -> int:
 
 # Maximisation bias (Sutton & Barto, Example 6.7) with DQN against Double DQN.
 _OVERESTIMATION_DEMO = dict(
+    # on the DQN defaults before issue 15's sweep (the published figure's): no norm, a
+    # constant step size of 1e-2
     config=dict(learning_starts=500, buffer_size=5_000, epsilon_decay_steps=5_000,
-                epsilon_end=0.1, target_update_period=2_000),
+                epsilon_end=0.1, target_update_period=2_000, norm="none",
+                learning_rate_decay=False, learning_rate=1e-2),
     options=dict(total_steps=20_000, eval_period=1_000, num_eval_episodes=100),
     env="MaximizationBias")
 
