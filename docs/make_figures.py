@@ -251,25 +251,29 @@ def qt_opt():
                     title="QT-Opt on Pendulum-v1 (JAX-native), 20k env steps")
 
 
-def _figure4(env: str, config, label: str, out: str, **options) -> None:
-    """One DQN configuration on ``env``, 5 vmapped seeds: Figure 4's two panels."""
+def _figure4(env: str, configs: dict, out: str, **options) -> None:
+    """DQN configurations (label -> config) on ``env``, 5 vmapped seeds each: Figure 4's
+    two panels."""
     from qlearn.experiment.compare import figure_return_and_q
 
-    runs = _train_runs({label: config}, env, seeds=5, **options)
+    runs = _train_runs(configs, env, seeds=5, **options)
     figure_return_and_q(runs, BENCHMARK_OUT / out,
                         legend_title=f"{env}, {options['total_steps'] // 1000}k env steps")
 
 
 def figure4_cartpole():
     """Benchmarks page: Mnih et al. (2013) Figure 4 at CPU scale, DQN with the defaults
-    as they were before issue 15's sweep on CartPole-v1, 5 seeds, 100k env steps (greedy
-    evaluation every 2k)."""
+    as they were before issue 15's sweep and as it chose them, on CartPole-v1, 5 seeds
+    each, 100k env steps (greedy evaluation every 2k)."""
     import qlearn
 
-    # the defaults before issue 15's sweep (the published figure's; its text reads it)
-    config = qlearn.DQNConfig(norm="none", learning_rate_decay=False, learning_rate=1e-2,
+    # the defaults before issue 15's sweep (the text on the Diagnostics page reads this
+    # line) beside the defaults it chose
+    before = qlearn.DQNConfig(norm="none", learning_rate_decay=False, learning_rate=1e-2,
                               target_update_period=400)
-    _figure4("CartPole-v1", config, "DQN, the defaults before Dec 2026 (lr 1e-2 constant)",
+    _figure4("CartPole-v1", {"DQN, defaults before the sweep (lr 1e-2 constant)": before,
+                             "DQN, defaults now (LayerNorm, lr 5e-3 decaying)":
+                                 qlearn.DQNConfig()},
              "figure4_cartpole.png", total_steps=100_000, eval_period=2_000)
 
 
@@ -283,7 +287,7 @@ def figure4_minatar():
     config = qlearn.DQNConfig(buffer_size=100_000, epsilon_decay_steps=100_000,
                               learning_rate=1e-3, norm="none", learning_rate_decay=False,
                               target_update_period=400)
-    _figure4("Breakout-MinAtar", config, "DQN (MLP), lr 1e-3, buffer 100k",
+    _figure4("Breakout-MinAtar", {"DQN (MLP), lr 1e-3, buffer 100k": config},
              "figure4_breakout_minatar.png", total_steps=400_000, eval_period=10_000)
 
 
