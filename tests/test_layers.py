@@ -6,6 +6,8 @@ included, relative ones resolved; nothing is imported to run these checks."""
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 from collections import defaultdict
 from pathlib import Path
 
@@ -214,3 +216,18 @@ def test_relative_and_lazy_imports_are_resolved(tmp_path):
     found = _imports("qlearn.loops.host", source)
     assert found == [("qlearn.agents.dqn", 1), ("qlearn.loops.skeleton", 2), ("qlearn", 4),
                      ("qlearn.replay.uniform", 5)]
+
+
+@pytest.mark.edge
+def test_making_an_env_imports_only_its_gymnax_modules():
+    # gymnax's package init imports every env (Pong pulls seaborn and matplotlib); qlearn
+    # imports the env in use only, and a later `import gymnax` still works and hands out
+    # the same classes.
+    code = ("import sys; from qlearn.envs import registry; "
+            "env, _ = registry.make('CartPole-v1'); registry.make('Breakout-MinAtar'); "
+            "heavy = [m for m in ('gymnax', 'seaborn', 'matplotlib') if m in sys.modules]; "
+            "import gymnax; same = type(gymnax.make('CartPole-v1')[0]) is type(env); "
+            "print(heavy, same, 'Pong-misc' in registry.known_ids())")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          check=True)
+    assert done.stdout.split("\n")[-2] == "[] True True", done.stdout
