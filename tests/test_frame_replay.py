@@ -27,11 +27,13 @@ def test_bytes_per_transition_and_the_1m_buffer_fits_in_7_5_gb():
 
 
 class PatternEnv(gym.Env):
-    """3x3 uint8 frames that name their env, episode and step; random terminations."""
+    """3x3 uint8 frames that name their env, episode and step; random terminations (with
+    ``termination_probability`` per step)."""
 
     metadata = {"render_modes": []}
 
-    def __init__(self):
+    def __init__(self, termination_probability: float = 0.2):
+        self.termination_probability = termination_probability
         self.observation_space = gym.spaces.Box(0, 255, (3, 3), np.uint8)
         self.action_space = gym.spaces.Discrete(3)
         self.episode = -1
@@ -45,7 +47,7 @@ class PatternEnv(gym.Env):
 
     def step(self, action):
         self.t += 1
-        terminated = bool(self.np_random.random() < 0.2)
+        terminated = bool(self.np_random.random() < self.termination_probability)
         return self._frame(), float(self.t), terminated, False, {}
 
     def _frame(self):

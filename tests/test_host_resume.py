@@ -8,7 +8,6 @@ row per evaluation."""
 import copy
 import shutil
 
-import gymnasium as gym
 import jax
 import numpy as np
 import pytest
@@ -21,6 +20,7 @@ from qlearn.experiment.driver import drive, load_state
 from qlearn.loops import host, host_replay, host_state, select
 from qlearn.loops.replay_files import ReplayFiles
 from qlearn.replay import frames
+from test_frame_replay import PatternEnv
 
 CARTPOLE = dict(env="CartPole-v1", loop="host", num_envs=4, total_steps=1536,
                 eval_period=512, checkpoint_period=512, learning_starts=128,
@@ -192,36 +192,11 @@ def test_interrupted_host_run_resumes_to_the_end_with_one_row_per_evaluation(tmp
     assert "index.json" in replay and any(name.startswith("full_") for name in replay)
 
 
-class PatternEnv(gym.Env):
-    """3x3 uint8 frames naming (t, episode, tag); terminates at random, so both episode
-    ends occur (the time limit truncates at 6 steps)."""
-
-    metadata = {"render_modes": []}
-
-    def __init__(self):
-        self.observation_space = gym.spaces.Box(0, 255, (3, 3), np.uint8)
-        self.action_space = gym.spaces.Discrete(3)
-        self.episode = -1
-
-    def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        if seed is not None:
-            self.tag = int(self.np_random.integers(1, 255))
-        self.t, self.episode = 0, self.episode + 1
-        return self._frame(), {}
-
-    def step(self, action):
-        self.t += 1
-        return self._frame(), float(self.t), bool(self.np_random.random() < 0.1), False, {}
-
-    def _frame(self):
-        frame = self.np_random.integers(0, 256, (3, 3), dtype=np.uint8)
-        frame[0] = (self.t, self.episode % 256, self.tag)
-        return frame
-
-
 def _pattern():
-    return FrameStackObservation(TimeLimit(PatternEnv(), 6), 4, padding_type="reset")
+    # test_frame_replay's frames naming (t, episode, tag); both episode ends occur (the
+    # time limit truncates at 6 steps)
+    return FrameStackObservation(TimeLimit(PatternEnv(termination_probability=0.1), 6), 4,
+                                 padding_type="reset")
 
 
 def _frame_trainer():
