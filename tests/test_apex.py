@@ -317,34 +317,28 @@ def test_two_actors_and_a_learner_learn_the_known_q_of_a_two_step_probe(local_ra
     # The answer does not depend on which actor's windows the learner saw first: every
     # window holds the same two transitions, and the learner does the updates due at the
     # accepted step count, so the outcome holds on a loaded machine too.
-    gamma = 0.9
-    # Built directly: make_configs knows env ids only; the env here is a factory.
-    agent = dqn.DQNConfig(gamma=gamma, hidden_sizes=(16,), batch_size=32, learning_starts=200,
-                          train_period=2, target_update_period=100)
-    train = qlearn.TrainConfig(env="TwoStepProbe", loop="host", num_envs=4, total_steps=4_000,
-                               eval_period=4_000, num_eval_episodes=1, num_heldout_states=8)
     config = apex.ApexConfig(num_actors=2)
-    trainer = apex.make_trainer(agent, train, config, env=_two_step_probe())
-    try:
-        state, history = trainer.run()
-        view = trainer.view(state)
-    finally:
-        trainer.close()
-    assert int(view.step[0]) >= train.total_steps
+    trainer, view, history = _probe_run(config, eval_period=4_000)
+    assert int(view.step[0]) >= trainer.train_config.total_steps
     due = trainer._due(int(view.step[0]))  # the learner does its updates in calls of a few
     assert due - config.updates_per_call < trainer.learner_updates <= due
     params = jax.tree_util.tree_map(lambda x: x[0], view.agent.params)
     q = np.asarray(trainer.agent.network.apply(params, np.array([[0.0], [1.0]], np.float32)))
-    np.testing.assert_allclose(q, [[gamma, gamma], [1.0, 1.0]], atol=0.01)
+    np.testing.assert_allclose(q, [[PROBE_GAMMA, PROBE_GAMMA], [1.0, 1.0]], atol=0.01)
     assert history[-1]["eval_return_mean"][0] == pytest.approx(1.0)
 
 
-def _probe_run(config, total_steps=4_000):
-    gamma = 0.9
-    agent = dqn.DQNConfig(gamma=gamma, hidden_sizes=(16,), batch_size=32, learning_starts=200,
-                          train_period=2, target_update_period=100)
+PROBE_GAMMA = 0.9
+
+
+def _probe_run(config, total_steps=4_000, eval_period=None):
+    """An Ape-X run on the two-step probe. Built directly: make_configs knows env ids
+    only; the env here is a factory."""
+    agent = dqn.DQNConfig(gamma=PROBE_GAMMA, hidden_sizes=(16,), batch_size=32,
+                          learning_starts=200, train_period=2, target_update_period=100)
     train = qlearn.TrainConfig(env="TwoStepProbe", loop="host", num_envs=4,
-                               total_steps=total_steps, eval_period=total_steps // 2,
+                               total_steps=total_steps,
+                               eval_period=eval_period or total_steps // 2,
                                num_eval_episodes=1, num_heldout_states=8)
     trainer = apex.make_trainer(agent, train, config, env=_two_step_probe())
     try:
