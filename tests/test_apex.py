@@ -18,7 +18,7 @@ import pytest
 import qlearn
 from qlearn.agents import dqn
 from qlearn.cli import main
-from qlearn.distributed import apex, apex_workers
+from qlearn.distributed import apex, apex_config, apex_workers
 from qlearn.errors import ConfigError
 
 NUM_ENVS = 2
@@ -37,8 +37,8 @@ def test_apex_epsilons_by_hand():
 
 @pytest.mark.unit
 def test_sub_buffer_capacity_is_a_multiple_of_num_envs():
-    assert apex_workers.sub_buffer_capacity(20_000, 3, 16) == 6_656  # 6666 -> 416 * 16
-    assert apex_workers.sub_buffer_capacity(100, 2, 16) == 48
+    assert apex_config.sub_buffer_capacity(20_000, 3, 16) == 6_656  # 6666 -> 416 * 16
+    assert apex_config.sub_buffer_capacity(100, 2, 16) == 48
 
 
 class FakeActor:

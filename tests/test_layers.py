@@ -231,3 +231,31 @@ def test_making_an_env_imports_only_its_gymnax_modules():
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           check=True)
     assert done.stdout.split("\n")[-2] == "[] True True", done.stdout
+
+
+@pytest.mark.edge
+def test_help_and_the_configs_load_no_jax():
+    # `qlearn --help` and every deep-RL command's help list the configs' fields without
+    # loading JAX (issue 18: help under a second); so do the configs themselves. The
+    # tabular commands' own help builds the env registry, which is JAX's.
+    helps = {"--help": "gridworld", "train --help": "--learning-rate-decay",
+             "train --algo pqn --help": "--rollout-steps",
+             "train --algo qt_opt --help": "--cem-num-elites", "compare --help": "--double-q",
+             "sweep --help": "--backend", "evaluate --help": "--video", "plot --help": "--metric"}
+    code = ("import sys, contextlib, io\n"
+            "from qlearn.cli import main\n"
+            "from qlearn.agents.configs import DQNConfig, PQNConfig, QTOptConfig\n"
+            "DQNConfig().validate(); PQNConfig().validate(); QTOptConfig().validate()\n"
+            "for line, flag in %r.items():\n"
+            "    out = io.StringIO()\n"
+            "    with contextlib.redirect_stdout(out):\n"
+            "        try:\n"
+            "            main(line.split())\n"
+            "        except SystemExit as done:\n"
+            "            assert done.code == 0, (line, done.code)\n"
+            "    assert flag in out.getvalue(), (line, flag)\n"
+            "print([m for m in ('jax', 'flax', 'optax', 'gymnax') if m in sys.modules])\n"
+            % helps)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split("\n")[-2] == "[]", done.stdout

@@ -10,7 +10,7 @@ import importlib
 
 from qlearn._version import __version__  # noqa: F401
 
-_EXPORTS = {"ConfigError": "qlearn.errors", "DQNConfig": "qlearn.agents.dqn",
+_EXPORTS = {"ConfigError": "qlearn.errors", "DQNConfig": "qlearn.agents.configs",
             "SweepResult": "qlearn.api", "TrainResult": "qlearn.api",
             "evaluate": "qlearn.api", "load": "qlearn.api", "resume": "qlearn.api",
             "sweep": "qlearn.api", "train": "qlearn.api",

@@ -76,9 +76,8 @@ PRESETS: dict[str, dict[str, dict]] = {
     # every 32k frames (8k steps), learning from 80k frames (20k steps); dueling and
     # Double DQN on. The rest is the Nature DQN's (batch 32, replay 1M, an update every 4
     # steps, 50M steps). Table 1 gives no gradient clipping, so none here. Evaluation
-    # epsilon 0.001 is Dopamine's Rainbow setting (Castro et al. 2018). Frame replay
-    # (Atari on the host loop) does not take prioritised replay yet: run this preset with
-    # replay="uniform", or wait for frames.py to gain priorities.
+    # epsilon 0.001 is Dopamine's Rainbow setting (Castro et al. 2018). On Atari (host
+    # loop) the priorities live beside the frame replay (qlearn.replay.prioritized_frames).
     "rainbow": {
         "agent": dict(network="nature_cnn", batch_size=32, buffer_size=1_000_000,
                       learning_rate=6.25e-5, adam_eps=1.5e-4, gamma=0.99,

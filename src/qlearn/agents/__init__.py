@@ -1,1 +1,2 @@
-"""Agents: one algorithm = frozen config + pure init / act / update."""
+"""Agents: one algorithm = frozen config (``configs``, no JAX) + pure init / act / update
+(``dqn``, ``qt_opt``, ``pqn``); ``registry`` builds the agent of a config."""

@@ -5,8 +5,7 @@ learn from replay with a target network (DQN, QT-Opt). The agent interface itsel
 
 from __future__ import annotations
 
-from qlearn.core.losses import LOSSES
-from qlearn.core.schedules import SCHEDULES
+from qlearn.core.choices import LOSSES, SCHEDULES
 from qlearn.errors import (check_choices, check_ints, check_positive, check_unit_interval,
                            is_int, is_number, require)
 

@@ -7,12 +7,12 @@ heads, noisy nets (``qlearn.networks.heads``), prioritised replay
 Pure functions over an explicit state; the loops in ``qlearn.loops`` drive them. Float
 hyperparameters (learning rate, gamma, tau, epsilon, ...) are passed at call time as a
 ``hyperparams`` dict of arrays, never baked into the compiled program, so a vmap over
-them is a sweep without recompiling. Shapes and counts come from the frozen config.
+them is a sweep without recompiling. Shapes and counts come from the frozen config
+(``DQNConfig``, defined in ``qlearn.agents.configs`` and re-exported here).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any
 
 import jax
@@ -21,161 +21,13 @@ import optax
 from flax import struct
 
 from qlearn.agents import optimizers
-from qlearn.agents.checks import check_replay_agent
+from qlearn.agents.configs import DQNConfig
 from qlearn.core.hyperparams import traced_floats
 from qlearn.core import distributional as categorical
 from qlearn.core import exploration, losses, multistep, schedules, targets
-from qlearn.errors import (check_bools, check_choices, check_ints, check_positive,
-                           check_unit_interval, is_number, require)
-from qlearn.networks.catalog import NETWORKS, check_norm, make_network
+from qlearn.networks.catalog import make_network
 from qlearn.networks.heads import NOISE_STREAM, scale_noise_init
 from qlearn.replay import prioritized, uniform
-
-
-@dataclass(frozen=True)
-class DQNConfig:
-    """Every DQN option, each stated once. Counts are in environment steps.
-
-    The defaults solve CartPole-v1 quickly on a CPU and END solved: many cheap
-    environment steps (16 envs, see TrainConfig) and few gradient steps (one per 16 env
-    steps), Double DQN, squared loss, LayerNorm, a large Adam step (5e-3) decaying linearly
-    to 0 over the run, and a target copy every 200 env steps. They were chosen by a sweep
-    on CartPole judged on the end of the run (benchmarks/defaults.py; the table is in the
-    documentation's Benchmarks page, docs/benchmarks.md).
-
-    Attributes:
-      hidden_sizes: widths of the MLP's hidden layers.
-      norm: "none" or "layer_norm" (LayerNorm after each hidden affine map of the MLP
-        or the MinAtar CNN, as PQN's network).
-      network: "mlp" (hidden_sizes, on flattened observations), "minatar_cnn" (Young &
-        Tian 2019) or "nature_cnn" (Mnih et al. 2015); see ``qlearn.networks.catalog``.
-      learning_rate: Adam step size (> 0).
-      learning_rate_decay: decay the step size linearly to 0 over the run's gradient
-        steps (the run's length is fixed when it starts; a longer run is a new run).
-      adam_eps: Adam's epsilon (> 0).
-      gamma: discount factor in [0, 1].
-      batch_size: transitions per gradient step (>= 1).
-      buffer_size: replay capacity in transitions (>= batch_size).
-      learning_starts: env steps collected before the first gradient step (>= 0).
-      train_period: env steps between collections' gradient phases (>= 1).
-      num_gradient_steps: gradient steps per train_period (K; >= 1).
-      target_update_period: env steps between target updates (>= 1).
-      tau: target update target <- tau * online + (1 - tau) * target, in (0, 1];
-        1 is the periodic hard copy of Mnih et al., < 1 is Polyak averaging.
-      double_q: online network selects the next action, target network evaluates it.
-      loss: "huber" or "squared".
-      max_grad_norm: global-norm gradient clipping threshold (> 0; inf disables).
-      exploration: "epsilon_greedy" (greedy w.p. 1-eps, each other action eps/(|A|-1)),
-        "epsilon_greedy_mixture" (uniform over all actions w.p. eps: greedy
-        1-eps+eps/|A|, the form of Sutton & Barto 5.4, the DQN paper and rlax) or
-        "boltzmann". The two greedy forms agree at eps_mixture = eps |A|/(|A|-1), so a
-        paper's epsilon explores slightly more under "epsilon_greedy"; use
-        "epsilon_greedy_mixture" to reproduce a paper's setting.
-      epsilon_start, epsilon_end: exploration schedule end points in [0, 1].
-      epsilon_decay_steps: env steps over which epsilon moves from start to end (>= 1).
-      epsilon_schedule: "linear", "exponential" or "constant" (epsilon_start throughout).
-      temperature: Boltzmann temperature (> 0), used when exploration is "boltzmann".
-      n_step: transitions per target (n >= 1): windows of n consecutive steps of one
-        environment are replayed, cut at episode ends.
-      multi_step_correction: how the n-step target treats replayed actions that the
-        target policy would not take: "none" (uncorrected n-step return, Rainbow),
-        "importance_sampling", "tree_backup", "retrace", "peng_q_lambda" or
-        "watkins_q_lambda" (see ``qlearn.core.multistep``). Irrelevant when n_step is 1.
-      td_lambda: lambda in [0, 1] of the corrections (unused by "none").
-      target_epsilon: the target policy pi is epsilon-greedy (qlearn's form: greedy
-        1-eps, each other action eps/(|A|-1)) with this epsilon in [0, 1] with respect to
-        the online network (double_q) or the target network; 0 is the greedy policy of
-        Q-learning. Every target, peng_q_lambda's included, bootstraps from
-        E_pi Q_target(s', .), which is the max-bootstrap max_a Q_target(s', a) (double_q:
-        Q_target(s', argmax_a Q_online(s', a))) only at 0. With a greedy target policy
-        retrace, tree_backup and watkins_q_lambda give the same target.
-      max_importance_ratio: truncation of pi/mu for "importance_sampling" (> 0; inf: none).
-      dueling: dueling heads (Wang et al. 2016), Q = V + A - mean_a A.
-      prioritized_replay: proportional prioritised replay (Schaul et al. 2016): windows
-        drawn with probability proportional to |delta|^alpha + 1e-6 (C51: its
-        cross-entropy), losses weighted by (N P)^-beta / max; new ones at max priority.
-      priority_exponent: alpha >= 0 of the priorities (0: uniform).
-      importance_exponent_start, importance_exponent_end: beta in [0, 1] of the
-        importance weights, moved linearly from start to end over the run's env steps.
-      distributional: C51 (Bellemare et al. 2017): a categorical return distribution on
-        num_atoms atoms spanning [v_min, v_max], learnt by the cross-entropy to the
-        projected (n-step, double) target; Q is its mean. The loss field is unused, and
-        multi_step_correction must be "none".
-      num_atoms: atoms of the distribution (>= 2).
-      v_min, v_max: the support's ends (v_min < v_max).
-      noisy_nets: factorised Gaussian noisy layers (Fortunato et al. 2018) instead of the
-        network's dense layers, with noise drawn afresh for every forward pass when
-        acting and learning (evaluation and the held-out max-Q use the mean weights).
-        Combine with epsilon_start = epsilon_end = 0 for exploration by noise alone.
-      noisy_sigma0: sigma0 > 0 of the noise's initial scale, sigma = sigma0/sqrt(fan_in).
-    """
-
-    hidden_sizes: tuple[int, ...] = (120, 84)
-    network: str = "mlp"
-    norm: str = "layer_norm"
-    learning_rate: float = 5e-3
-    learning_rate_decay: bool = True
-    adam_eps: float = 1e-8
-    gamma: float = 0.99
-    batch_size: int = 128
-    buffer_size: int = 20_000
-    learning_starts: int = 2_048
-    train_period: int = 16
-    num_gradient_steps: int = 1
-    target_update_period: int = 200
-    tau: float = 1.0
-    double_q: bool = True
-    loss: str = "squared"
-    max_grad_norm: float = 10.0
-    exploration: str = "epsilon_greedy"
-    epsilon_start: float = 1.0
-    epsilon_end: float = 0.05
-    epsilon_decay_steps: int = 40_000
-    epsilon_schedule: str = "linear"
-    temperature: float = 1.0
-    n_step: int = 1
-    multi_step_correction: str = "none"
-    td_lambda: float = 0.9
-    target_epsilon: float = 0.0
-    max_importance_ratio: float = float("inf")
-    dueling: bool = False
-    prioritized_replay: bool = False
-    priority_exponent: float = 0.6
-    importance_exponent_start: float = 0.4
-    importance_exponent_end: float = 1.0
-    distributional: bool = False
-    num_atoms: int = 51
-    v_min: float = -10.0
-    v_max: float = 10.0
-    noisy_nets: bool = False
-    noisy_sigma0: float = 0.5
-
-    def validate(self) -> None:
-        """Check every field; a bad one is a one-line ConfigError."""
-        check_replay_agent(self)
-        check_ints(self, ("n_step",))
-        check_ints(self, ("num_atoms",), lowest=2)
-        check_bools(self, ("double_q", "learning_rate_decay", "dueling", "prioritized_replay",
-                           "distributional", "noisy_nets"))
-        problem = check_norm(self.network, self.norm)
-        require(problem is None, "norm", self.norm, problem or "")
-        require(self.norm != "batch_norm", "norm", self.norm,
-                "allowed for DQN: none, layer_norm (batch_norm is PQN's)")
-        check_positive(self, ("temperature", "noisy_sigma0"))
-        check_unit_interval(self, ("td_lambda", "target_epsilon", "importance_exponent_start",
-                                   "importance_exponent_end"))
-        require(is_number(self.priority_exponent) and self.priority_exponent >= 0,
-                "priority_exponent", self.priority_exponent, "must be >= 0")
-        require(is_number(self.v_min) and is_number(self.v_max) and self.v_min < self.v_max,
-                "v_max", self.v_max, f"must be a number above v_min ({self.v_min})")
-        require(not self.distributional or self.multi_step_correction == "none",
-                "multi_step_correction", self.multi_step_correction,
-                'must be "none" with distributional (C51 targets are uncorrected n-step)')
-        require(is_number(self.max_importance_ratio) and self.max_importance_ratio > 0,
-                "max_importance_ratio", self.max_importance_ratio,
-                "must be > 0 (inf: no truncation)")
-        check_choices(self, {"exploration": exploration.EXPLORATIONS, "network": NETWORKS,
-                             "multi_step_correction": multistep.CORRECTIONS})
 
 
 def hyperparams(config: DQNConfig) -> dict[str, jax.Array]:

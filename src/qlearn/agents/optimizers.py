@@ -7,7 +7,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import optax
 
-OPTIMIZERS = ("adam", "radam")
+from qlearn.agents.configs import OPTIMIZERS
 
 
 def make(hyperparams, kind: str = "adam", decay: bool = False,

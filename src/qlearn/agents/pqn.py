@@ -14,12 +14,12 @@ updates regress Q(s_t, a_t) on G_t. LayerNorm in the network makes the TD fixed 
 stable without a target network (the paper's analysis). The rollout and the minibatches
 are the loop's (``qlearn.loops.rollout``); the targets are ``qlearn.core.multistep``'s
 one recursion (``lambda_returns``). Pure functions over an explicit state, float
-hyperparameters traced, as ``qlearn.agents.dqn``.
+hyperparameters traced, as ``qlearn.agents.dqn``; ``PQNConfig`` is defined in
+``qlearn.agents.configs``.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any
 
 import jax
@@ -29,81 +29,9 @@ from flax import struct
 
 from qlearn.core import exploration, losses, multistep, schedules
 from qlearn.agents import optimizers
-from qlearn.agents.checks import check_learner
-from qlearn.errors import (check_bools, check_choices, check_ints, check_positive,
-                           check_unit_interval, require)
-from qlearn.networks.catalog import NETWORKS, check_norm, make_network
+from qlearn.agents.configs import PQNConfig
+from qlearn.networks.catalog import make_network
 
-
-
-@dataclass(frozen=True)
-class PQNConfig:
-    """Every PQN option, each stated once. Counts are in environment steps.
-
-    The defaults are purejaxql's CartPole settings (pqn_cartpole.yaml): 32 envs (set in
-    TrainConfig) x 64 steps per update, 4 epochs x 16 minibatches, lambda 0.95, RAdam
-    with lr 1e-4 decaying linearly to 0, LayerNorm MLP 256-256, rewards scaled by 0.1,
-    epsilon 1 -> 0.2 over the first 20% of the run (100k of 500k steps).
-
-    Attributes:
-      hidden_sizes: widths of the MLP's hidden layers.
-      network: "mlp" or "minatar_cnn" (``qlearn.networks.catalog``).
-      norm: "layer_norm" (PQN's), "batch_norm" (purejaxql's other option: the learning
-        forward pass normalises by its minibatch's statistics and updates running
-        averages, which acting, the targets and evaluation use) or "none".
-      learning_rate: the optimiser's step size (> 0).
-      learning_rate_decay: decay the step size linearly to 0 over the run's updates.
-      optimizer: "radam" (purejaxql's) or "adam".
-      adam_eps: the optimiser's epsilon (> 0).
-      max_grad_norm: global-norm gradient clipping threshold (> 0; inf disables).
-      gamma: discount factor in [0, 1].
-      td_lambda: lambda of the Q(lambda) targets, in [0, 1] (0: one-step Q-learning).
-      rollout_steps: vector steps per rollout (>= 1); an update collects
-        num_envs x rollout_steps env steps.
-      num_epochs: passes over each rollout (>= 1).
-      num_minibatches: minibatches per pass (>= 1; divides num_envs x rollout_steps).
-      exploration: "epsilon_greedy" or "epsilon_greedy_mixture" (PQN's: uniform w.p.
-        eps), see ``qlearn.core.exploration``.
-      epsilon_start, epsilon_end: exploration schedule end points in [0, 1].
-      epsilon_decay_steps: env steps over which epsilon moves from start to end (>= 1).
-      epsilon_schedule: "linear", "exponential" or "constant".
-      reward_scale: rewards are multiplied by this for learning (> 0); returns are
-        reported unscaled.
-      loss: "squared" (PQN's) or "huber".
-    """
-
-    hidden_sizes: tuple[int, ...] = (256, 256)
-    network: str = "mlp"
-    norm: str = "layer_norm"
-    learning_rate: float = 1e-4
-    learning_rate_decay: bool = True
-    optimizer: str = "radam"
-    adam_eps: float = 1e-8
-    max_grad_norm: float = 10.0
-    gamma: float = 0.99
-    td_lambda: float = 0.95
-    rollout_steps: int = 64
-    num_epochs: int = 4
-    num_minibatches: int = 16
-    exploration: str = "epsilon_greedy_mixture"
-    epsilon_start: float = 1.0
-    epsilon_end: float = 0.2
-    epsilon_decay_steps: int = 100_000
-    epsilon_schedule: str = "linear"
-    reward_scale: float = 0.1
-    loss: str = "squared"
-
-    def validate(self) -> None:
-        """Check every field; a bad one is a one-line ConfigError."""
-        check_ints(self, ("rollout_steps", "num_epochs", "num_minibatches"))
-        check_learner(self)
-        check_choices(self, {"network": NETWORKS[:2], "optimizer": optimizers.OPTIMIZERS,
-                             "exploration": ("epsilon_greedy", "epsilon_greedy_mixture")})
-        problem = check_norm(self.network, self.norm)
-        require(problem is None, "norm", self.norm, problem or "")
-        check_bools(self, ("learning_rate_decay",))
-        check_positive(self, ("reward_scale",))
-        check_unit_interval(self, ("td_lambda",))
 
 
 @struct.dataclass

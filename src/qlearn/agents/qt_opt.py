@@ -9,14 +9,12 @@ where Q'_i are Polyak-averaged copies of the critics (clipped double Q, as in QT
 Acting uses the CEM argmax of the online Q_1, perturbed by Gaussian noise, or a uniform
 random action with probability epsilon. Pure functions over an explicit state, as in
 ``qlearn.agents.dqn``: float hyperparameters are a traced ``hyperparams`` dict, counts
-come from the frozen config. The state carries its own PRNG key for the CEM of the
-targets (split at every update).
+come from the frozen config (``QTOptConfig``, in ``qlearn.agents.configs``). The state
+carries its own PRNG key for the CEM of the targets (split at every update).
 """
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
 from typing import Any
 
 import jax
@@ -28,80 +26,12 @@ from qlearn.core.hyperparams import traced_floats
 from qlearn.core import exploration, losses, schedules, targets
 from qlearn.agents import optimizers
 from qlearn.core.cem import cem_maximize
-from qlearn.agents.checks import check_replay_agent
-from qlearn.errors import check_ints, check_positive, is_number, require
+from qlearn.agents.configs import QTOptConfig
 from qlearn.networks.critic import MLPCritic
 from qlearn.replay import uniform
 from qlearn.replay.uniform import Transition
 
 NUM_CRITICS = 2
-
-
-@dataclass(frozen=True)
-class QTOptConfig:
-    """Every QT-Opt option, each stated once. Counts are in environment steps.
-
-    The defaults are tuned for Pendulum-v1 on a CPU (see benchmarks/qt_opt.py).
-
-    Attributes:
-      hidden_sizes: widths of each critic's hidden layers.
-      learning_rate: Adam step size (> 0).
-      adam_eps: Adam's epsilon (> 0).
-      gamma: discount factor in [0, 1].
-      batch_size: transitions per gradient step (>= 1).
-      buffer_size: replay capacity in transitions (>= batch_size).
-      learning_starts: env steps collected before the first gradient step (>= 0).
-      train_period: env steps between gradient phases (>= 1).
-      num_gradient_steps: gradient steps per train_period (>= 1).
-      target_update_period: env steps between target updates (>= 1).
-      tau: target <- tau * online + (1 - tau) * target, in (0, 1] (Polyak averaging).
-      loss: "huber" or "squared".
-      max_grad_norm: global-norm gradient clipping threshold (> 0; inf disables).
-      epsilon_start, epsilon_end: probability of a uniform random action, schedule end
-        points in [0, 1].
-      epsilon_decay_steps: env steps from start to end (>= 1).
-      epsilon_schedule: "linear", "exponential" or "constant".
-      noise_std: standard deviation of the Gaussian exploration noise around the CEM
-        action, as a fraction of each dimension's half-range (high - low) / 2 (>= 0).
-      cem_num_samples: CEM samples per state per iteration (>= cem_num_elites).
-      cem_num_elites: CEM elites refitted to (>= 1).
-      cem_num_iterations: CEM iterations (>= 1).
-      cem_init_std: initial CEM standard deviation as a fraction of the half-range
-        (> 0); the initial mean is the centre of the box.
-    """
-
-    hidden_sizes: tuple[int, ...] = (64, 64)
-    learning_rate: float = 1e-3
-    adam_eps: float = 1e-8
-    gamma: float = 0.99
-    batch_size: int = 128
-    buffer_size: int = 100_000
-    learning_starts: int = 1_000
-    train_period: int = 4
-    num_gradient_steps: int = 1
-    target_update_period: int = 4
-    tau: float = 0.02
-    loss: str = "squared"
-    max_grad_norm: float = 10.0
-    epsilon_start: float = 1.0
-    epsilon_end: float = 0.0
-    epsilon_decay_steps: int = 1_000
-    epsilon_schedule: str = "linear"
-    noise_std: float = 0.1
-    cem_num_samples: int = 64
-    cem_num_elites: int = 6
-    cem_num_iterations: int = 2
-    cem_init_std: float = 1.0
-
-    def validate(self) -> None:
-        """Check every field; a bad one is a one-line ConfigError."""
-        check_replay_agent(self)
-        check_ints(self, ("cem_num_samples", "cem_num_elites", "cem_num_iterations"))
-        require(self.cem_num_samples >= self.cem_num_elites, "cem_num_samples",
-                self.cem_num_samples, f"must be >= cem_num_elites ({self.cem_num_elites})")
-        require(is_number(self.noise_std) and 0 <= self.noise_std < math.inf, "noise_std",
-                self.noise_std, "must be a finite number >= 0")
-        check_positive(self, ("cem_init_std",))
 
 
 def hyperparams(config: QTOptConfig) -> dict[str, jax.Array]:

@@ -1,33 +1,15 @@
-"""The algorithms by name: config class, traced hyperparameters and the one ``build_agent``
-every loop uses."""
+"""The algorithms by name: config class (``qlearn.agents.configs``, re-exported here),
+traced hyperparameters and the one ``build_agent`` every loop uses."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from qlearn.agents import dqn, pqn, qt_opt
+from qlearn.agents.configs import ALGOS, algo_name, config_class  # noqa: F401 (re-exported)
 from qlearn.core.hyperparams import traced_floats
 from qlearn.envs.spaces import ActionSpace
 from qlearn.errors import ConfigError
-
-ALGOS = {"dqn": dqn.DQNConfig, "qt_opt": qt_opt.QTOptConfig, "pqn": pqn.PQNConfig}
-
-
-def config_class(algo: str) -> type:
-    """The config class of an algorithm name; ConfigError for an unknown one."""
-    if algo not in ALGOS:
-        raise ConfigError("algo", algo, f"allowed: {', '.join(ALGOS)}")
-    return ALGOS[algo]
-
-
-def algo_name(config) -> str:
-    """The name of the algorithm a config belongs to ("dqn", "qt_opt", "pqn")."""
-    for name, cls in ALGOS.items():
-        if type(config) is cls:
-            return name
-    raise ConfigError("config", type(config).__name__, f"allowed: "
-                      f"{', '.join(cls.__name__ for cls in ALGOS.values())}")
-
 
 def traced_hyperparams(config) -> dict:
     """The traced float hyperparameters of any algorithm's config: every float field as a

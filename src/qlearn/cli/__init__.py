@@ -9,7 +9,9 @@ begun 1, a signal 128 + its number. A ``QlearnWarning`` is one line on stderr.
 
 SIGINT is caught from the first line of ``main``, before the heavy imports (JAX, Flax):
 one arriving while they load ends the command with status 130 once they have loaded,
-never with a traceback from inside an import.
+never with a traceback from inside an import. Help needs neither: the configs whose
+fields are the flags import no JAX (``qlearn.agents.configs``), the tabular commands'
+flags are built only for those commands, and JAX loads once a command line has parsed.
 """
 
 from __future__ import annotations
@@ -27,14 +29,16 @@ from qlearn.errors import (ConfigError, QlearnWarning, RunWriteError, TrainingDi
 __all__ = ["build_parser", "main"]
 
 
-def build_parser(algo: str = "dqn") -> argparse.ArgumentParser:
-    """The parser of every command; ``train`` takes the flags of ``algo``'s config."""
+def build_parser(algo: str = "dqn", command: str | None = None) -> argparse.ArgumentParser:
+    """The parser of every command; ``train`` takes the flags of ``algo``'s config. Given
+    the ``command`` on the line, the tabular commands' flags are added only when it is one
+    of them (building them loads JAX, which no other command's help needs)."""
     from qlearn.cli import commands, tabular
 
     parser = Parser(prog="qlearn", description="Q-learning on JAX.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
     commands.add_parsers(sub, algo)
-    tabular.add_parsers(sub)
+    tabular.add_parsers(sub, flags=command is None or command in tabular.HANDLERS)
     return parser
 
 
@@ -81,7 +85,9 @@ def main(argv: list[str] | None = None) -> int:
         except ConfigError as error:
             print(error_line(error), file=sys.stderr)
             return 2
-        args = build_parser(algo).parse_args(argv)
+        args = build_parser(algo, argv[0] if argv else "").parse_args(argv)
+        if args.command in commands.HANDLERS:  # help has exited by now: load JAX, Flax
+            import qlearn.api  # noqa: F401  (while SIGINT is still held)
     if held.signum is not None:
         print("qlearn: interrupted", file=sys.stderr)
         return 130

@@ -15,10 +15,8 @@ import sys
 import time
 from pathlib import Path
 
-import qlearn.api as api
 from qlearn.cli.flags import add_config_flags, given, parse_path
 from qlearn.errors import ConfigError, RunFolderError, TrainingInterrupted
-from qlearn.experiment.results import CHECKPOINTS
 from qlearn.experiment.run_folder import check_output_path
 
 
@@ -29,7 +27,7 @@ _NOT_COMPARED = ("env", "num_seeds", "diagnose_overestimation", "preset")
 def algo_in(argv: list[str]) -> str:
     """The value of ``--algo`` on a train command line (default dqn); it decides which
     agent's fields are flags."""
-    from qlearn.agents.registry import config_class
+    from qlearn.agents.configs import config_class
 
     algo = "dqn"
     for i, arg in enumerate(argv):
@@ -44,11 +42,11 @@ def algo_in(argv: list[str]) -> str:
 def add_parsers(sub, algo: str = "dqn") -> None:
     """Add the deep-RL commands to the subparsers ``sub``; ``train`` takes the flags of
     ``algo``'s config."""
-    from qlearn.agents.dqn import DQNConfig
-    from qlearn.agents.registry import ALGOS
+    from qlearn.agents.configs import ALGOS, DQNConfig
+    from qlearn.distributed.apex_config import ApexConfig
     from qlearn.loops.train_config import TrainConfig
 
-    train = sub.add_parser("train", help="train DQN or QT-Opt (default: DQN on CartPole-v1)",
+    train = sub.add_parser("train", help="train DQN, PQN or QT-Opt (default: DQN on CartPole-v1)",
                            description="Train an agent. The flags below are those of "
                            f"--algo {algo}; see qlearn train --algo NAME --help for another.")
     train.add_argument("--algo", choices=tuple(ALGOS), default=None,
@@ -65,8 +63,6 @@ def add_parsers(sub, algo: str = "dqn") -> None:
                        help="apex: distributed actors + replay + one learner on Ray "
                             "(host-loop envs; needs qlearn[ray]); the flags below "
                             "--num-actors ... --ray-address configure it")
-    from qlearn.distributed.apex import ApexConfig
-
     add_config_flags(train, ApexConfig)
 
     collect = sub.add_parser(
@@ -146,7 +142,9 @@ def add_parsers(sub, algo: str = "dqn") -> None:
 
 
 def _cmd_train(args) -> int:
-    from qlearn.agents.registry import ALGOS
+    import qlearn.api as api
+    from qlearn.agents.configs import ALGOS
+    from qlearn.distributed.apex_config import ApexConfig
     from qlearn.loops.train_config import TrainConfig
     from qlearn.replay import dataset
 
@@ -154,8 +152,6 @@ def _cmd_train(args) -> int:
     config_cls = ALGOS[algo]
     agent_fields = given(args, config_cls)
     train_fields = given(args, TrainConfig)
-    from qlearn.distributed.apex import ApexConfig
-
     apex_fields = given(args, ApexConfig)
     if apex_fields and args.distributed is None:
         field = sorted(apex_fields)[0]
@@ -233,6 +229,8 @@ def _env_preset(train_fields: dict) -> None:
 
 
 def _report(result, out: Path) -> int:
+    from qlearn.experiment.results import CHECKPOINTS
+
     rows = result.metrics
     last = [r for r in rows if r["step"] == rows[-1]["step"]]
     mean = sum(r["eval_return_mean"] for r in last) / len(last)
@@ -248,7 +246,7 @@ def _report(result, out: Path) -> int:
 
 
 def _cmd_compare(args) -> int:
-    from qlearn.agents.dqn import DQNConfig
+    from qlearn.agents.configs import DQNConfig
     from qlearn.loops.train_config import TrainConfig
 
     grid = {**given(args, DQNConfig), **given(args, TrainConfig, skip=_NOT_COMPARED)}
@@ -258,6 +256,8 @@ def _cmd_compare(args) -> int:
 
 
 def _run_compare(grid, config, env, seeds, out, progress, options) -> int:
+    import qlearn.api as api
+
     out = check_output_path(out)
     if (out / "table.md").exists():
         raise ConfigError("out", str(out), "already holds a comparison; choose another folder")
@@ -274,6 +274,8 @@ def _run_compare(grid, config, env, seeds, out, progress, options) -> int:
 
 
 def _cmd_sweep(args) -> int:
+    import qlearn.api as api
+
     if args.ray_address is not None and args.backend != "ray":
         raise ConfigError("ray_address", args.ray_address, "needs --backend ray")
     out = check_output_path(args.out or Path("runs") / f"sweep-{args.spec.stem}")
@@ -308,7 +310,7 @@ _OVERESTIMATION_DEMO = dict(
 
 
 def _cmd_demo(args) -> int:
-    from qlearn.agents.dqn import DQNConfig
+    from qlearn.agents.configs import DQNConfig
 
     demo = _OVERESTIMATION_DEMO
     out = args.out or Path("runs") / f"demo-{args.name}-{time.strftime('%Y%m%d-%H%M%S')}"
@@ -317,6 +319,8 @@ def _cmd_demo(args) -> int:
 
 
 def _cmd_collect(args) -> int:
+    import qlearn.api as api
+
     check_output_path(args.out)
     if args.out.exists():
         raise ConfigError("out", str(args.out), "already exists; choose another file")
@@ -328,6 +332,8 @@ def _cmd_collect(args) -> int:
 
 
 def _cmd_evaluate(args) -> int:
+    import qlearn.api as api
+
     api.enable_compilation_cache()
     returns = api.evaluate(args.run, episodes=args.episodes, seed=args.seed, which=args.params)
     for seed, row in enumerate(returns):

@@ -22,14 +22,20 @@ from qlearn.experiment.run_folder import check_output_path, hold
 from qlearn.errors import ConfigError, is_int
 
 
-def add_parsers(sub) -> None:
-    """Add ``tabular`` and ``gridworld`` to the CLI's subparsers ``sub``."""
+def add_parsers(sub, flags: bool = True) -> None:
+    """Add ``tabular`` and ``gridworld`` to the CLI's subparsers ``sub``; without
+    ``flags`` only their names and help lines (their flags' help needs the env registry,
+    which loads JAX: ``qlearn --help`` does without)."""
+    tab = sub.add_parser(
+        "tabular", help="tabular TD control or dynamic programming on a finite MDP")
+    grid = sub.add_parser(
+        "gridworld", help="the lecture's GridWorld: policy iteration, Q-learning, exploration")
+    if not flags:
+        return
     from qlearn.envs import registry
     from qlearn.experiment import tabular_run
     from qlearn.tabular import td
 
-    tab = sub.add_parser(
-        "tabular", help="tabular TD control or dynamic programming on a finite MDP")
     tab.add_argument("--env", default="GridWorld-5x5", metavar="ENV",
                      help="one of "
                           f"{', '.join(registry.tabular_ids(False))} (default: GridWorld-5x5)")
@@ -46,8 +52,6 @@ def add_parsers(sub) -> None:
                      help="run folder (default: runs/tabular-ENV-ALGO-TIMESTAMP)")
     tab.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
-    grid = sub.add_parser(
-        "gridworld", help="the lecture's GridWorld: policy iteration, Q-learning, exploration")
     add_config_flags(grid, tabular_run.GridworldConfig)
     grid.add_argument("--out", type=parse_path, default=None,
                       help="folder for the figures (default: runs/gridworld-TIMESTAMP)")

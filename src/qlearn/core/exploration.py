@@ -31,7 +31,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-EXPLORATIONS = ("epsilon_greedy", "epsilon_greedy_mixture", "boltzmann")
+from qlearn.core.choices import EXPLORATIONS
+
 
 
 def greedy_probs(q):

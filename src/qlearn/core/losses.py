@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-LOSSES = ("huber", "squared")
+from qlearn.core.choices import LOSSES
+
 
 
 def squared_loss(x):

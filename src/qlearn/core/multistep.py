@@ -77,8 +77,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-CORRECTIONS = ("none", "importance_sampling", "tree_backup", "retrace", "peng_q_lambda",
-               "watkins_q_lambda")
+from qlearn.core.choices import CORRECTIONS
+
 # Corrections whose continued return subtracts Q(s'_k, a_{k+1}) rather than v_k.
 CONTROL_VARIATE = ("importance_sampling", "tree_backup", "retrace", "watkins_q_lambda")
 

@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-SCHEDULES = ("constant", "linear", "exponential")
+from qlearn.core.choices import SCHEDULES
+
 
 
 def constant(value):

@@ -39,12 +39,6 @@ def ray_module():
     return ray_runtime.require("distributed", "apex")
 
 
-def sub_buffer_capacity(buffer_size: int, num_actors: int, num_envs: int) -> int:
-    """Slots of each actor's replay: buffer_size // num_actors, down to a multiple of
-    num_envs (so an env's steps stay num_envs slots apart across the wrap-around)."""
-    return (buffer_size // num_actors) // num_envs * num_envs
-
-
 def actor_epsilons(num_actors: int, epsilon: float, alpha: float) -> list[float]:
     """Ape-X's exploration rates epsilon_i = epsilon ** (1 + i * alpha / (N - 1)), i < N
     (Horgan et al. 2018, eq. 1; epsilon = 0.4, alpha = 7 in the paper); [epsilon] for N = 1."""

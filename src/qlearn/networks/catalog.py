@@ -5,9 +5,8 @@ from __future__ import annotations
 from typing import Sequence
 
 from qlearn.networks.cnn import MinAtarQNetwork, NatureQNetwork
-from qlearn.networks.mlp import NORMS, MLPQNetwork
-
-NETWORKS = ("mlp", "minatar_cnn", "nature_cnn")
+from qlearn.networks.choices import NETWORKS, check_norm
+from qlearn.networks.mlp import MLPQNetwork
 
 
 def make_network(name: str, num_actions: int, hidden_sizes: Sequence[int], norm: str = "none",
@@ -34,11 +33,3 @@ def check_observation(name: str, shape) -> str | None:
         return f"needs [stack, height, width] frames of at least 36x36, not shape {tuple(shape)}"
     return None
 
-
-def check_norm(name: str, norm: str) -> str | None:
-    """Why network ``name`` cannot take normalisation ``norm`` (None if it can)."""
-    if norm not in NORMS:
-        return f"allowed: {', '.join(NORMS)}"
-    if norm != "none" and name == "nature_cnn":
-        return "is available for the mlp and minatar_cnn networks only"
-    return None

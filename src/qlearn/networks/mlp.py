@@ -7,9 +7,9 @@ from typing import Sequence
 import flax.linen as nn
 import jax.numpy as jnp
 
+from qlearn.networks.choices import NORMS
 from qlearn.networks.heads import dense, q_head
 
-NORMS = ("none", "layer_norm", "batch_norm")
 
 
 def normalise(norm: str, x, train: bool = False):

@@ -1,0 +1,11 @@
+"""The names of the options core's functions take (losses, schedules, exploration
+policies, multi-step corrections), in a module that imports nothing: the agents' configs
+validate against them without loading JAX, so ``qlearn train --help`` stays fast. Each
+name's meaning is documented where it is implemented (``losses``, ``schedules``,
+``exploration``, ``multistep``)."""
+
+LOSSES = ("huber", "squared")
+SCHEDULES = ("constant", "linear", "exponential")
+EXPLORATIONS = ("epsilon_greedy", "epsilon_greedy_mixture", "boltzmann")
+CORRECTIONS = ("none", "importance_sampling", "tree_backup", "retrace", "peng_q_lambda",
+               "watkins_q_lambda")
