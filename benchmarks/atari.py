@@ -3,6 +3,7 @@ the frame replay's resident memory.
 
     python benchmarks/atari.py                     # all parts, Breakout
     python benchmarks/atari.py --part memory --slots 200000
+    python benchmarks/atari.py --part envs --env-steps 2000   # both Atari backends
 
 Prints one JSON line per measurement. Counts are agent steps (env steps; 4 frames each).
 """
@@ -38,18 +39,46 @@ def rss_bytes() -> int:
     raise RuntimeError("no VmRSS")
 
 
-def part_env(num_envs: int, steps: int):
-    envs = gymnasium_vector.make_vector(lambda: atari.make_atari(GAME), num_envs)
+def env_speed(backend: str, num_envs: int, steps: int) -> tuple[float, float]:
+    """(env steps per wall second, per CPU second of this process, all its threads) of
+    ``num_envs`` envs of ``backend`` (``TrainConfig.atari_backend``) stepped ``steps``
+    times with uniformly random actions, after a reset. On a machine shared with other
+    jobs the CPU rate is the steadier one: it does not count the time spent waiting for
+    a core."""
+    envs = gymnasium_vector.env_factory(GAME, atari_backend=backend).make_vector(num_envs)
     envs.reset(seed=0)
     rng = np.random.default_rng(0)
-    start = time.perf_counter()
-    for _ in range(steps):
-        envs.step(rng.integers(0, envs.single_action_space.n, num_envs))
-    wall = time.perf_counter() - start
+    actions = rng.integers(0, envs.single_action_space.n, (steps, num_envs))
+    start, start_cpu = time.perf_counter(), time.process_time()
+    for row in actions:
+        envs.step(row)
+    wall, cpu = time.perf_counter() - start, time.process_time() - start_cpu
     envs.close()
-    emit(part="env_only", game=GAME, num_envs=num_envs, env_steps=steps * num_envs,
-         env_steps_per_s=round(steps * num_envs / wall, 1),
-         frames_per_s=round(steps * num_envs * atari.FRAME_SKIP / wall, 1))
+    return steps * num_envs / wall, steps * num_envs / cpu
+
+
+def part_envs(steps: int, counts=(1, 4, 8)):
+    """Env-only speed of both Atari backends, Gymnasium's wrappers first, then ale-py's
+    vector env, for each number of envs; then native / gymnasium for each."""
+    with open("/proc/loadavg") as f:
+        load = f.read().split()[:3]
+    rates, cpu_rates = {}, {}
+    for backend in ("gymnasium", "native"):
+        for num_envs in counts:
+            rate, cpu_rate = env_speed(backend, num_envs, steps)
+            rates[backend, num_envs], cpu_rates[backend, num_envs] = rate, cpu_rate
+            emit(part="env_only", game=GAME, backend=backend, num_envs=num_envs,
+                 env_steps=steps * num_envs, env_steps_per_s=round(rate, 1),
+                 frames_per_s=round(rate * atari.FRAME_SKIP, 1),
+                 env_steps_per_cpu_s=round(cpu_rate, 1), loadavg=load)
+    for num_envs in counts:
+        emit(part="env_only_ratio", game=GAME, num_envs=num_envs,
+             native_over_gymnasium=round(rates["native", num_envs]
+                                         / rates["gymnasium", num_envs], 2),
+             native_over_gymnasium_1_env=round(rates["native", num_envs]
+                                               / rates["gymnasium", 1], 2),
+             native_over_gymnasium_per_cpu_s=round(cpu_rates["native", num_envs]
+                                                   / cpu_rates["gymnasium", num_envs], 2))
 
 
 def part_update(batch_size: int, repeats: int):
@@ -154,17 +183,18 @@ def part_memory(slots: int):
 
 def main():
     parser = argparse.ArgumentParser()
-    parser.add_argument("--part", choices=("env", "update", "train", "memory", "all"),
+    parser.add_argument("--part", choices=("envs", "update", "train", "memory", "all"),
                         default="all", nargs="+")
     parser.add_argument("--slots", type=int, default=100_000)
+    parser.add_argument("--env-steps", type=int, default=2_000,
+                        help="vector steps per backend and number of envs (--part envs)")
     parser.add_argument("--train-steps", type=int, default=4_000)
     args = parser.parse_args()
     args.part = set(args.part)
     if args.part & {"memory", "all"}:
         part_memory(args.slots)
-    if args.part & {"env", "all"}:
-        part_env(num_envs=1, steps=2_000)
-        part_env(num_envs=4, steps=1_000)
+    if args.part & {"envs", "all"}:
+        part_envs(args.env_steps)
     if args.part & {"update", "all"}:
         part_update(batch_size=32, repeats=30)
     if args.part & {"train", "all"}:

@@ -2,26 +2,58 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Callable
 
 import gymnasium as gym
 from gymnasium.vector import AutoresetMode, SyncVectorEnv, VectorEnv
 
-from qlearn.envs import atari
+from qlearn.envs import atari, atari_vector
 from qlearn.errors import ConfigError
 
 
+@dataclass(frozen=True)
+class AtariFactory:
+    """Builds one Atari env with DQN's preprocessing (``qlearn.envs.atari.make_atari``)
+    when called; ``make_vector`` builds many: ale-py's own vector env
+    (``qlearn.envs.atari_vector``) with ``backend`` "native" where it can build the id,
+    else Gymnasium's wrappers in a ``SyncVectorEnv``."""
+
+    env_id: str
+    repeat_action_probability: float = 0.0
+    render_mode: str | None = None
+    backend: str = "native"
+
+    def __call__(self) -> gym.Env:
+        return atari.make_atari(self.env_id, self.repeat_action_probability, self.render_mode)
+
+    def make_vector(self, num_envs: int) -> VectorEnv:
+        game = atari_vector.native_game(self.env_id)
+        if self.backend == "native" and game and self.render_mode is None:
+            return atari_vector.make_native_vector(game, num_envs,
+                                                   self.repeat_action_probability)
+        return _sync_vector(self, num_envs)
+
+
 def env_factory(env, repeat_action_probability: float = 0.0,
-                render_mode: str | None = None) -> Callable[[], gym.Env]:
-    """A zero-argument callable building one env.
+                render_mode: str | None = None,
+                atari_backend: str = "native") -> Callable[[], gym.Env]:
+    """A zero-argument callable building one env (``make_vector`` builds many).
 
     Args:
       env: a Gymnasium id (``ALE/...`` ids get DQN's Atari preprocessing,
-        ``qlearn.envs.atari``) or a callable returning a ``gymnasium.Env``.
+        ``qlearn.envs.atari``: an ``AtariFactory``) or a callable returning a
+        ``gymnasium.Env``.
       repeat_action_probability: sticky actions; only Atari ids support it here.
+      atari_backend: Atari ids' vector envs: "native" (ale-py's, where it can build
+        the id) or "gymnasium" (Gymnasium's wrappers); see ``AtariFactory``.
     Raises:
-      ConfigError: an id Gymnasium does not know, or sticky actions on a non-Atari id.
+      ConfigError: an id Gymnasium does not know, sticky actions on a non-Atari id, or
+        an unknown ``atari_backend``.
     """
+    if atari_backend not in atari.BACKENDS:
+        raise ConfigError("atari_backend", atari_backend,
+                          f"allowed: {', '.join(atari.BACKENDS)}")
     if callable(env) and not isinstance(env, str):
         return env
     if atari.is_atari(env):
@@ -37,7 +69,7 @@ def env_factory(env, repeat_action_probability: float = 0.0,
         raise ConfigError("env", env, f"unknown environment: neither a registered Gymnasium "
                           f"id nor one of {', '.join(registry.known_ids())}") from None
     if atari.is_atari(env):
-        return lambda: atari.make_atari(env, repeat_action_probability, render_mode)
+        return AtariFactory(env, repeat_action_probability, render_mode, atari_backend)
     if repeat_action_probability > 0:
         raise ConfigError("repeat_action_probability", repeat_action_probability,
                           "is supported on gymnax and Atari ids only; must be 0 here")
@@ -45,8 +77,14 @@ def env_factory(env, repeat_action_probability: float = 0.0,
 
 
 def make_vector(factory: Callable[[], gym.Env], num_envs: int) -> VectorEnv:
-    """``num_envs`` copies stepped in this process, autoreset in the same step (the
-    pre-reset observation in ``info["final_obs"]``)."""
+    """``num_envs`` envs autoreset in the same step (the pre-reset observation in
+    ``info["final_obs"]`` where ``info["_final_obs"]``): the factory's own vector env if
+    it has one (``AtariFactory.make_vector``), else copies stepped in this process."""
+    own = getattr(factory, "make_vector", None)
+    return own(num_envs) if own is not None else _sync_vector(factory, num_envs)
+
+
+def _sync_vector(factory: Callable[[], gym.Env], num_envs: int) -> VectorEnv:
     return SyncVectorEnv([factory for _ in range(num_envs)],
                          autoreset_mode=AutoresetMode.SAME_STEP)
 

@@ -1,9 +1,10 @@
 """DQN on any Gymnasium environment with discrete actions, and QT-Opt on any with a
 box action space, stepped on the host.
 
-The environments (``gymnasium.vector`` envs, or Atari with DQN's preprocessing) run in
-Python; everything else is compiled: batched acting is one jitted call per vector step,
-and at the end of each collection window one jitted call adds the window to replay
+The environments (``gymnasium.vector`` envs, or Atari with DQN's preprocessing: ale-py's
+own vector env or Gymnasium's wrappers, ``TrainConfig.atari_backend``) run on the host;
+everything else is compiled: batched acting is one jitted call per vector step, and at
+the end of each collection window one jitted call adds the window to replay
 (``qlearn.loops.host_replay``), runs its gradient steps and updates the target network
 when due. Same agents, chunk plan, metrics and bookkeeping (``qlearn.loops.skeleton``) as
 the JAX-native loop. ``collect_window`` is public: Ape-X's actors
@@ -101,8 +102,9 @@ class HostTrainer(host_state.HostCheckpoints, interfaces.Trainer):
     def __init__(self, agent_config, train_config: TrainConfig, env=None, train_envs=None,
                  replay: str = "auto", clip_rewards: bool | None = None):
         source = self.source = train_config.env if env is None else env
-        self.factory = gymnasium_vector.env_factory(source,
-                                                    train_config.repeat_action_probability)
+        self.factory = gymnasium_vector.env_factory(
+            source, train_config.repeat_action_probability,
+            atari_backend=train_config.atari_backend)
         self.is_atari = atari.is_atari(source)
         self.clip_rewards = self.is_atari if clip_rewards is None else clip_rewards
         self._train_envs = train_envs

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from qlearn.envs.atari import BACKENDS as ATARI_BACKENDS
 from qlearn.errors import check_bools, check_ints, is_number, require
 
 LOOPS = ("auto", "jax_native", "host")
@@ -30,6 +31,11 @@ class TrainConfig:
       repeat_action_probability: sticky actions (Machado et al. 2018): the probability
         that the environment repeats its previous action instead of the agent's, in
         [0, 1) (``qlearn.envs.sticky`` on gymnax; ALE's own option on Atari).
+      atari_backend: host loop, Atari ids: who steps the vector envs: "native" (ale-py's
+        own vector env, C++ threads, ``qlearn.envs.atari_vector``) or "gymnasium"
+        (Gymnasium's wrappers in a sync vector env, ``qlearn.envs.atari``); the same
+        preprocessing (the no-op start and episode-cap counts differ slightly: see the
+        Atari guide). Ids or settings the native env cannot build use "gymnasium".
       terminal_on_life_loss: Atari on the host loop: a lost life ends the bootstrap
         (discount 0) for learning, without resetting the game (Mnih et al. 2015).
       eval_epsilon: host loop only: evaluation acts uniformly at random with this
@@ -67,6 +73,7 @@ class TrainConfig:
     loop: str = "auto"
     preset: str = ""
     repeat_action_probability: float = 0.0
+    atari_backend: str = "native"
     terminal_on_life_loss: bool = False
     eval_epsilon: float = 0.0
     num_envs: int = 16
@@ -88,6 +95,8 @@ class TrainConfig:
         require(is_number(self.repeat_action_probability)
                 and 0.0 <= self.repeat_action_probability < 1.0, "repeat_action_probability",
                 self.repeat_action_probability, "must be in [0, 1)")
+        require(self.atari_backend in ATARI_BACKENDS, "atari_backend", self.atari_backend,
+                f"allowed: {', '.join(ATARI_BACKENDS)}")
         require(is_number(self.eval_epsilon) and 0.0 <= self.eval_epsilon <= 1.0,
                 "eval_epsilon", self.eval_epsilon, "must be in [0, 1]")
         for name, lowest in _COUNTS.items():
