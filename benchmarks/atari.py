@@ -57,9 +57,31 @@ def env_speed(backend: str, num_envs: int, steps: int) -> tuple[float, float]:
     return steps * num_envs / wall, steps * num_envs / cpu
 
 
+def emulator_steps_per_cpu_s(steps: int) -> float:
+    """Agent steps (4 frames) per CPU second of the bare emulator, one ALE stepped with
+    random actions and no screen work at all: the bound of any backend on one core."""
+    atari.register()
+    import gymnasium as gym
+
+    env = gym.make(GAME, frameskip=1, repeat_action_probability=0.0)
+    env.reset(seed=0)
+    ale = env.unwrapped.ale
+    action_set = ale.getMinimalActionSet()
+    actions = np.random.default_rng(0).integers(0, len(action_set), steps * atari.FRAME_SKIP)
+    start = time.process_time()
+    for action in actions:
+        ale.act(action_set[action])
+        if ale.game_over():
+            ale.reset_game()
+    cpu = time.process_time() - start
+    env.close()
+    return steps / cpu
+
+
 def part_envs(steps: int, counts=(1, 4, 8)):
     """Env-only speed of both Atari backends, Gymnasium's wrappers first, then ale-py's
-    vector env, for each number of envs; then native / gymnasium for each."""
+    vector env, for each number of envs; the bare emulator's; then native / gymnasium
+    for each number of envs."""
     with open("/proc/loadavg") as f:
         load = f.read().split()[:3]
     rates, cpu_rates = {}, {}
@@ -71,6 +93,8 @@ def part_envs(steps: int, counts=(1, 4, 8)):
                  env_steps=steps * num_envs, env_steps_per_s=round(rate, 1),
                  frames_per_s=round(rate * atari.FRAME_SKIP, 1),
                  env_steps_per_cpu_s=round(cpu_rate, 1), loadavg=load)
+    emit(part="emulator_only", game=GAME, env_steps=steps,
+         env_steps_per_cpu_s=round(emulator_steps_per_cpu_s(steps), 1), loadavg=load)
     for num_envs in counts:
         emit(part="env_only_ratio", game=GAME, num_envs=num_envs,
              native_over_gymnasium=round(rates["native", num_envs]
