@@ -209,3 +209,41 @@ def test_divergence_on_the_command_line_is_one_line_and_exit_1(tmp_path):
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "training diverged at step" in lines[0], proc.stderr
     assert "the last good checkpoint is" in lines[0]
+
+
+def _visible_scalars(folder, tag):
+    """[(step, value)] of ``tag`` as TensorBoard shows a seed's logs: its event files in
+    order, a SessionLog START at step s hiding the earlier events whose step is >= s."""
+    from tensorboardX.proto import event_pb2
+
+    shown = []
+    for path in sorted(folder.glob("events.out.tfevents.*")):
+        data, i = path.read_bytes(), 0
+        while i < len(data):  # TFRecord: u64 length, u32 crc, payload, u32 crc
+            length = int.from_bytes(data[i:i + 8], "little")
+            event = event_pb2.Event.FromString(data[i + 12:i + 12 + length])
+            i += 16 + length
+            if event.HasField("session_log") and event.session_log.status == 1:  # START
+                shown = [(step, value) for step, value in shown if step < event.step]
+            shown += [(event.step, v.simple_value) for v in event.summary.value if v.tag == tag]
+    return shown
+
+
+def test_a_reopened_run_hides_the_tensorboard_events_after_its_checkpoint(tmp_path):
+    # The interrupted process logged steps 100-300; its checkpoint held the row of step
+    # 100; the resumed run logs 200 and 300 again, with other values. TensorBoard must show
+    # each step once, with the resumed run's values.
+    from qlearn.experiment.run_folder import METRIC_COLUMNS, RunWriter
+
+    config = {"train": {"num_seeds": 1}}
+    row = lambda step, value: {**{c: value for c in METRIC_COLUMNS}, "seed": 0, "step": step}
+    first = RunWriter(tmp_path, config, rows=None)
+    first.append([row(100, 1.0), row(200, 2.0), row(300, 3.0)])
+    first.close()
+    time.sleep(1.1)  # a new event file name (tensorboardX names them by the second)
+    resumed = RunWriter(tmp_path, config, rows=[row(100, 1.0)])
+    resumed.append([row(200, 20.0), row(300, 30.0)])
+    resumed.close()
+    assert _visible_scalars(tmp_path / "tb" / "seed_0", "eval_return_mean") == [
+        (100, 1.0), (200, 20.0), (300, 30.0)]
+    assert [r["step"] for r in read_metrics(tmp_path)] == [100, 200, 300]

@@ -215,7 +215,10 @@ class RunWriter:
     """Creates (or, with ``rows``, reopens) the run folder and streams metrics into it.
 
     ``rows``: metrics already recorded (a resumed run's checkpoint holds them);
-    metrics.csv is rewritten to exactly these before new rows are appended. ``columns``:
+    metrics.csv is rewritten to exactly these before new rows are appended, and each
+    TensorBoard log gets a restart marker at the step after the last of them
+    (``purge_step``): TensorBoard hides what the interrupted process logged after its
+    checkpoint, which the resumed run logs again. ``columns``:
     those of metrics.csv, "seed" and "step" first and "wall_s" last (default: a DQN or
     QT-Opt run's; tabular runs have their own, ``qlearn.experiment.tabular_run``).
     """
@@ -237,8 +240,10 @@ class RunWriter:
             from tensorboardX import SummaryWriter
 
             num_seeds = config["train"]["num_seeds"]
-            self._tb = [SummaryWriter(str(self.run_dir / "tb" / f"seed_{i}"))
-                        for i in range(num_seeds)]
+            purge = None if rows is None else int(max((r["step"] for r in rows),
+                                                      default=-1)) + 1
+            self._tb = [SummaryWriter(str(self.run_dir / "tb" / f"seed_{i}"),
+                                      purge_step=purge) for i in range(num_seeds)]
 
     def append(self, rows: list[dict]) -> None:
         """Append rows to metrics.csv (flushed) and to the TensorBoard logs."""
