@@ -256,6 +256,7 @@ def test_frame_replay_restores_exactly_and_no_window_crosses_the_resume_cut(tmp_
         fresh.close()
 
 
+@pytest.mark.filterwarnings("ignore:learning_starts")  # replay only, by design
 @pytest.mark.edge
 def test_frame_run_driven_resumes_to_the_end(tmp_path):
     # The run folder path through the driver (incremental frame replay files).
@@ -280,6 +281,7 @@ def test_frame_run_driven_resumes_to_the_end(tmp_path):
     assert [row["step"] for row in result.metrics] == [40, 80, 120]
 
 
+@pytest.mark.filterwarnings("ignore:learning_starts")  # replay only, by design
 @pytest.mark.edge
 def test_checkpoint_bytes_without_a_folder_hold_the_whole_replay(tmp_path):
     # A sweep trial streams its checkpoints as bytes (no run folder): the replay is in

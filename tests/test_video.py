@@ -14,6 +14,9 @@ from qlearn.loops import host, recording
 pytestmark = pytest.mark.edge
 
 
+# Reading the MP4 back (imageio.mimread) starts ffmpeg from this JAX process with a
+# pre-exec step, and Python then warns about fork; qlearn's own writer silences it.
+@pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")
 def test_evaluate_video_of_a_minatar_run(tmp_path, capsys):
     out = tmp_path / "run"
     assert main(["train", "--env", "Breakout-MinAtar", "--network", "minatar_cnn",
