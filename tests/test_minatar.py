@@ -161,6 +161,21 @@ def test_cli_preset_recorded_in_config_json(tmp_path, capsys):
 
 
 @pytest.mark.unit
+def test_presets_are_dqns_and_none_keeps_the_chosen_algorithm(capsys):
+    # `--preset none` with another algorithm builds that algorithm's config (a PQN-only
+    # field is checked by PQNConfig, not refused as unknown); a named preset is DQN's.
+    assert main(["train", "--algo", "pqn", "--preset", "none", "--rollout-steps", "0"]) == 2
+    assert capsys.readouterr().err.strip() == ("qlearn: error: --rollout-steps=0: must be an "
+                                               "integer >= 1")
+    assert main(["train", "--algo", "pqn", "--env", "Breakout-MinAtar", "--preset",
+                 "minatar"]) == 2
+    assert capsys.readouterr().err.strip() == ("qlearn: error: --preset='minatar': is a DQN "
+                                               "preset; with --algo pqn only none is allowed")
+    agent, _ = qlearn.api.make_configs("pqn", preset="none")
+    assert type(agent).__name__ == "PQNConfig"
+
+
+@pytest.mark.unit
 def test_env_presets_by_id():
     from qlearn import presets
 

@@ -183,7 +183,11 @@ def _cmd_train(args) -> int:
         _env_preset(train_fields)
     if args.distributed is not None and train_fields.get("loop", "auto") == "auto":
         train_fields["loop"] = "host"  # Ape-X actors step Gymnasium envs
-    if train_fields.get("preset"):  # a preset's agent options are DQN's; flags override them
+    preset = train_fields.get("preset", "")
+    if preset not in ("", "none"):  # a preset's agent options are DQN's; flags override them
+        if algo != "dqn":
+            raise ConfigError("preset", preset, f"is a DQN preset; with --algo {algo} "
+                              f"only none is allowed")
         agent_config, train_config = api.make_configs(None, **agent_fields, **train_fields)
     else:
         agent_config, train_config = api.make_configs(config_cls(**agent_fields),

@@ -56,7 +56,7 @@ def make_configs(config=None, **options) -> tuple[Any, TrainConfig]:
     agent_options = {k: v for k, v in options.items() if k in agent_names and v is not None}
     train_options = {k: v for k, v in options.items() if k in train_names and v is not None}
     preset = train_options.pop("preset", "")
-    if preset and config is not None:
+    if preset not in ("", "none") and config is not None:
         raise ConfigError("preset", preset, "cannot be combined with a config object; pass "
                           "agent options as keyword arguments instead")
     agent_options, train_options = presets.resolve(preset, agent_options, train_options)
