@@ -1,9 +1,10 @@
 """CartPole-v1 benchmarks; prints one JSON object per result line.
 
 (a) ``--part cleanrl``: a 500k-step run with CleanRL's published CartPole settings (one env
-    unless ``--num-envs`` says otherwise, buffer 10k, batch 128, lr 2.5e-4, target copy every 500 steps, learning starts 10k,
-    one gradient step per 10 env steps, epsilon 1 -> 0.05 over 250k steps, MLP 120-84,
-    squared loss, no gradient clipping). Wall time includes compiling. If
+    unless ``--num-envs`` says otherwise, buffer 10k, batch 128, constant lr 2.5e-4,
+    target copy every 500 steps, learning starts 10k, one gradient step per 10 env steps,
+    epsilon 1 -> 0.05 over 250k steps, MLP 120-84 without LayerNorm, max over the target
+    network (no double Q), squared loss, no gradient clipping). Wall time includes compiling. If
     stable-baselines3 is importable, its DQN runs the same settings and the ratio is printed.
 (b) ``--part solve``: time-to-solve with qlearn's defaults: seconds from process start until
     the greedy eval mean over 10 episodes first reaches >= 475, one process per seed, with
@@ -24,7 +25,10 @@ import tempfile
 import time
 
 SOLVED = 475.0
-CLEANRL = dict(hidden_sizes=(120, 84), learning_rate=2.5e-4, gamma=0.99, batch_size=128,
+# CleanRL's dqn.py / dqn_jax.py: plain Dense-ReLU network (no LayerNorm), a constant step
+# size, the max over the target network (no double Q); qlearn's defaults differ on all three.
+CLEANRL = dict(hidden_sizes=(120, 84), norm="none", learning_rate_decay=False, double_q=False,
+               learning_rate=2.5e-4, gamma=0.99, batch_size=128,
                buffer_size=10_000, learning_starts=10_000, train_period=10,
                num_gradient_steps=1, target_update_period=500, tau=1.0, loss="squared",
                max_grad_norm=float("inf"), exploration="epsilon_greedy_mixture",
