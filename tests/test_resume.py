@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 
 import qlearn
-from qlearn import api
 from qlearn.errors import RunFolderError, TrainingDiverged, TrainingInterrupted
 from qlearn.experiment import checkpoint, driver
 from qlearn.experiment.configs import configs_from_dict

@@ -7,8 +7,6 @@ from __future__ import annotations
 import jax.numpy as jnp
 import optax
 
-from qlearn.agents.configs import OPTIMIZERS
-
 
 def make(hyperparams, kind: str = "adam", decay: bool = False,
          total_updates: int = 1) -> optax.GradientTransformation:

@@ -56,15 +56,12 @@ from ``qlearn.distributed.ray_runtime``, only when a run starts.
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 import math
 import time
 import uuid
-from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from qlearn.distributed import ray_runtime

@@ -28,9 +28,9 @@ from flax import serialization
 
 from qlearn.agents.registry import traced_hyperparams
 from qlearn.distributed import ray_runtime
+from qlearn.distributed.apex_config import ApexConfig
 from qlearn.loops import host
 from qlearn.loops.host_replay import UniformReplay, cut_newest_rows
-from qlearn.replay import uniform
 
 
 def ray_module():

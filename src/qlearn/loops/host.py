@@ -25,8 +25,6 @@ included). One seed per run (``num_seeds`` = 1).
 
 from __future__ import annotations
 
-import dataclasses
-from typing import Any
 
 import gymnasium as gym
 import jax

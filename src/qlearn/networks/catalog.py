@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Sequence
 
 from qlearn.networks.cnn import MinAtarQNetwork, NatureQNetwork
-from qlearn.networks.choices import NETWORKS, check_norm
+from qlearn.networks.choices import NETWORKS
 from qlearn.networks.mlp import MLPQNetwork
 
 

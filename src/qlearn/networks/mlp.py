@@ -7,9 +7,7 @@ from typing import Sequence
 import flax.linen as nn
 import jax.numpy as jnp
 
-from qlearn.networks.choices import NORMS
 from qlearn.networks.heads import dense, q_head
-
 
 
 def normalise(norm: str, x, train: bool = False):
