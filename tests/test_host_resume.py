@@ -199,9 +199,10 @@ def _pattern():
                                  padding_type="reset")
 
 
-def _frame_trainer():
-    agent = qlearn.DQNConfig(buffer_size=48, batch_size=4, learning_starts=10**6,
-                             train_period=2, gamma=0.9, n_step=3)
+def _frame_trainer(**agent_options):
+    agent = qlearn.DQNConfig(**{**dict(buffer_size=48, batch_size=4, learning_starts=10**6,
+                                       train_period=2, gamma=0.9, n_step=3),
+                                **agent_options})
     train = qlearn.TrainConfig(env="Pattern", loop="host", num_envs=2, total_steps=120,
                                eval_period=40, checkpoint_period=20, num_eval_episodes=1,
                                num_heldout_states=4)
@@ -302,5 +303,62 @@ def test_checkpoint_bytes_without_a_folder_hold_the_whole_replay(tmp_path):
         assert int(np.asarray(state.buffer.size).sum()) > 0
         tree, _ = checkpoint.load("checkpoint", fresh.state_template(), data)
         _assert_trees_equal(host_state.to_tree(state), tree)
+    finally:
+        fresh.close()
+
+
+def _tree_is_consistent(tree) -> bool:
+    """Every inner node of a sum tree (numpy levels) is the sum of its two children."""
+    levels = [np.asarray(level) for level in tree.levels]
+    return all(np.allclose(levels[l], levels[l + 1][0::2] + levels[l + 1][1::2])
+               for l in range(len(levels) - 1))
+
+
+@pytest.mark.edge
+@pytest.mark.parametrize("kind", ["uniform", "frames"])
+def test_prioritised_replay_resumes_exactly_with_its_priorities_kept_whole(tmp_path, kind):
+    # Priorities change anywhere in the buffer (each gradient step rewrites its batch's),
+    # so the sum tree is kept whole in every checkpoint while the slots go to the
+    # incremental replay files; a run checkpointed at full and delta files restores its
+    # tree, maximum and counts exactly, and the resume cut keeps the tree consistent.
+    folder = tmp_path / "checkpoints"
+    folder.mkdir()
+    if kind == "uniform":
+        agent, train = qlearn.api.make_configs(**CARTPOLE, prioritized_replay=True, n_step=2)
+        make = lambda: select.make_trainer(agent, train)
+        stop_at = 1024
+    else:
+        make = lambda: _frame_trainer(prioritized_replay=True, learning_starts=20)
+        stop_at = 60
+    trainer = make()
+    try:
+        saved, path, _ = _run_to(trainer, stop_at, folder)
+    finally:
+        trainer.close()
+    assert any(p.name.startswith("delta") for p in (folder / "replay").glob("*.npz"))
+    leaves = np.asarray(saved["buffer"]["tree"]["levels"][str(len(
+        saved["buffer"]["tree"]["levels"]) - 1)])
+    assert len(np.unique(leaves[leaves > 0])) > 2  # learnt priorities, not only the max
+    fresh = make()
+    try:
+        tree, _ = checkpoint.load(path, fresh.state_template(folder))
+        state = fresh.restore_state(tree, folder)
+        _assert_trees_equal(host_state.to_tree(state), saved)
+        fresh.resume_envs(state)
+        buffer = jax.device_get(state.buffer)
+        assert _tree_is_consistent(buffer.tree)
+        if kind == "frames":  # an opened transition is sampleable, its extra slot not
+            before = jax.device_get(fresh.restore_state(tree, folder).buffer)
+            slots = before.frames.num_slots
+            for env in range(2):
+                newest = (int(before.frames.position[env]) - 1) % slots
+                if before.frames.starts[env, newest]:
+                    extra = int(before.frames.position[env]) % slots
+                    leaves = buffer.tree.levels[-1]
+                    assert leaves[env * slots + newest] == buffer.max_priority
+                    assert leaves[env * slots + extra] == 0
+        plans = fresh.chunk_plans(state.step)
+        state, _ = fresh.run_chunk(state, fresh.hyperparams, plans[0])  # it runs on
+        assert _tree_is_consistent(jax.device_get(state.buffer).tree)
     finally:
         fresh.close()

@@ -15,6 +15,16 @@ from qlearn.replay import prioritized, uniform
 _TRANSITION_FIELDS = {f.name for f in dataclasses.fields(uniform.Transition)}
 
 
+def ring_part(buffer):
+    """(the part of ``buffer`` that holds its slots, that part's key in the buffer's state
+    dict): a prioritised buffer's ring buffer ("replay") or frame buffer ("frames"),
+    else the buffer itself (""). A prioritised buffer's sum tree is the rest."""
+    if prioritized.is_prioritized(buffer):
+        key = "replay" if hasattr(buffer, "replay") else "frames"
+        return getattr(buffer, key), key
+    return buffer, ""
+
+
 def transition(**fields) -> uniform.Transition:
     """A Transition from the fields this version of it has."""
     return uniform.Transition(**{k: v for k, v in fields.items() if k in _TRANSITION_FIELDS})
@@ -66,7 +76,7 @@ class UniformReplay:
 
     def ring_shape(self, buffer) -> tuple:
         """The buffer's leading axes that index slots: (capacity,)."""
-        return tuple(jax.tree_util.tree_leaves(buffer.storage)[0].shape[:1])
+        return tuple(jax.tree_util.tree_leaves(ring_part(buffer)[0].storage)[0].shape[:1])
 
     def slot_writes(self, window) -> np.ndarray:
         """Slots a window writes into each ring [1]: its valid rows."""
@@ -74,7 +84,8 @@ class UniformReplay:
 
     def cut(self, buffer, obs):
         """End every env's trajectory where it stands (a resume): the newest row is
-        marked ``last``. Returns (buffer, slots written per ring [1]: none)."""
+        marked ``last`` (priorities unchanged). Returns (buffer, slots written per ring
+        [1]: none)."""
         return cut_newest_rows(buffer, self.num_envs), np.zeros(1, np.int64)
 
     def dirty_slots(self, num_envs: int) -> int:
@@ -131,7 +142,7 @@ class FrameReplay:
 
     def ring_shape(self, buffer) -> tuple:
         """The buffer's leading axes that index slots: (num_envs, slots per env)."""
-        return tuple(buffer.frames.shape[:2])
+        return tuple(ring_part(buffer)[0].frames.shape[:2])
 
     def slot_writes(self, window) -> np.ndarray:
         """Slots a window writes into each env's ring [num_envs]: one per valid row, and
@@ -144,9 +155,7 @@ class FrameReplay:
         """End every env's trajectory where it stands (a resume; ``frames.cut``) with the
         newest frames of ``obs`` [num_envs, stack, ...]. Returns (buffer, slots written
         per ring [num_envs])."""
-        from qlearn.replay import frames
-
-        buffer, written = frames.cut(buffer, obs[:, -1])
+        buffer, written = self._module().cut(buffer, obs[:, -1])
         return buffer, np.asarray(written, np.int64)
 
     def dirty_slots(self, num_envs: int) -> int:
@@ -166,9 +175,12 @@ def add_masked(buffer: uniform.ReplayBuffer, batch, valid) -> uniform.ReplayBuff
                                 jnp.minimum(buffer.size + count, capacity).astype(jnp.int32))
 
 
-def cut_newest_rows(buffer: uniform.ReplayBuffer, num_envs: int) -> uniform.ReplayBuffer:
+def cut_newest_rows(buffer, num_envs: int):
     """Mark the newest ``num_envs`` slots ``last`` (no window continues past them); a
-    no-op on an empty buffer. The discount is untouched, so the cut bootstraps."""
+    no-op on an empty buffer. The discount is untouched, so the cut bootstraps. A
+    prioritised buffer keeps its priorities."""
+    if prioritized.is_prioritized(buffer):
+        return buffer.replace(replay=cut_newest_rows(buffer.replay, num_envs))
     capacity = buffer.capacity
     index = (buffer.position - 1 - jnp.arange(num_envs)) % capacity
     last = buffer.storage.last

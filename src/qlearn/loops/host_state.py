@@ -24,7 +24,7 @@ import numpy as np
 from flax import serialization
 
 from qlearn.core import seeding
-from qlearn.loops import skeleton
+from qlearn.loops import host_replay, skeleton
 from qlearn.loops.replay_files import ReplayFiles
 
 # The bookkeeping's host numbers, with the dtypes they are saved in.
@@ -166,7 +166,8 @@ class HostCheckpoints:
 
     def _files(self, buffer) -> ReplayFiles:
         if self.replay_files is None:
-            self.replay_files = ReplayFiles(self.replay.ring_shape(buffer))
+            self.replay_files = ReplayFiles(self.replay.ring_shape(buffer),
+                                            host_replay.ring_part(buffer)[1])
         return self.replay_files
 
     def state_template(self, folder=None):

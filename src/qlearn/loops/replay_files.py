@@ -39,12 +39,12 @@ _FILE = re.compile(r"^(full|delta)_(?:(\d+)_)?(\d+)\.npz$")
 _STEP_FILE = re.compile(r"step_(\d+)\.ckpt$")
 
 
-def _row_leaves(buffer_dict: dict, ring_shape) -> dict:
-    """The flattened buffer leaves whose leading axes are ``ring_shape``."""
+def _row_leaves(buffer_dict: dict, ring_shape, prefix: str = "") -> dict:
+    """The flattened buffer leaves under ``prefix`` whose leading axes are ``ring_shape``."""
     flat = traverse_util.flatten_dict(buffer_dict, sep="/")
     n = len(ring_shape)
-    return {name: leaf for name, leaf in flat.items()
-            if len(np.shape(leaf)) >= n and tuple(np.shape(leaf)[:n]) == tuple(ring_shape)}
+    return {name: leaf for name, leaf in flat.items() if name.startswith(prefix)
+            and len(np.shape(leaf)) >= n and tuple(np.shape(leaf)[:n]) == tuple(ring_shape)}
 
 
 def _files(folder: Path) -> list[tuple[str, int, int, Path]]:
@@ -64,10 +64,15 @@ class ReplayFiles:
     Args:
       ring_shape: the buffer's leading axes that index slots: (capacity,) or
         (num_rings, slots per ring); the last is a ring's length.
+      ring_key: where the slots are in the buffer's state dict: "" (the buffer itself)
+        or the key of the part that holds them ("replay" of a prioritised buffer). Only
+        that part's rows are written by slot; everything else (a sum tree of priorities,
+        which changes anywhere) is kept whole in the checkpoint's tree.
     """
 
-    def __init__(self, ring_shape):
+    def __init__(self, ring_shape, ring_key: str = ""):
         self.ring_shape = tuple(ring_shape)
+        self.prefix = f"{ring_key}/" if ring_key else ""
         self.num_rings = int(np.prod(self.ring_shape[:-1], dtype=np.int64))
         self.ring_size = self.ring_shape[-1]
         self.saved_writes = None  # [rings] writes at the last checkpoint; None: none yet
@@ -80,7 +85,7 @@ class ReplayFiles:
     def small_leaves(self, buffer) -> dict:
         """The buffer's leaves that are not rows (positions, sizes): kept in the tree."""
         flat = traverse_util.flatten_dict(serialization.to_state_dict(buffer), sep="/")
-        rows = _row_leaves(serialization.to_state_dict(buffer), self.ring_shape)
+        rows = _row_leaves(serialization.to_state_dict(buffer), self.ring_shape, self.prefix)
         return {name.replace("/", "."): leaf for name, leaf in flat.items() if name not in rows}
 
     def save(self, folder: Path, step: int, buffer, writes, keep: int) -> dict:
@@ -92,8 +97,9 @@ class ReplayFiles:
         folder = Path(folder) / "replay"
         folder.mkdir(parents=True, exist_ok=True)
         state = serialization.to_state_dict(buffer)
-        position = np.asarray(jax.device_get(state["position"])).reshape(-1)
-        size = np.asarray(jax.device_get(state["size"])).reshape(-1)
+        flat = traverse_util.flatten_dict(state, sep="/")
+        position = np.asarray(jax.device_get(flat[self.prefix + "position"])).reshape(-1)
+        size = np.asarray(jax.device_get(flat[self.prefix + "size"])).reshape(-1)
         writes = np.asarray(writes, np.int64)
         full = self.saved_writes is None
         if not full:
@@ -105,7 +111,7 @@ class ReplayFiles:
             r * self.ring_size + (position[r] - count[r] + np.arange(count[r])) % self.ring_size
             for r in range(self.num_rings)]).astype(np.int64)
         arrays = {"index": index}
-        for name, leaf in _row_leaves(state, self.ring_shape).items():
+        for name, leaf in _row_leaves(state, self.ring_shape, self.prefix).items():
             rows = leaf.reshape((-1,) + tuple(leaf.shape[len(self.ring_shape):]))
             arrays["leaf." + name.replace("/", ".")] = np.asarray(
                 jax.device_get(rows if whole else rows[index]))
@@ -153,7 +159,7 @@ class ReplayFiles:
         chain.append(files[("full", -1, full_step)])
         state_template = serialization.to_state_dict(buffer_template)
         flat = traverse_util.flatten_dict(state_template, sep="/")
-        rows = _row_leaves(state_template, self.ring_shape)
+        rows = _row_leaves(state_template, self.ring_shape, self.prefix)
         restored = {}
         for name, leaf in flat.items():
             if name in rows:

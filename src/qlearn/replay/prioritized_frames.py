@@ -80,3 +80,20 @@ def sample(buffer: PrioritizedFrameBuffer, key, batch_size: int, stack_size: int
     probabilities = tree.leaves()[index] / jnp.maximum(total, jnp.finfo(jnp.float32).tiny)
     weights = prioritized.importance_weights(probabilities, float(num_envs * slots), beta)
     return transitions, continues, index, weights
+
+
+def cut(buffer: PrioritizedFrameBuffer, final_frame):
+    """``frames.cut`` (a resumed run): where an env's newest transition gets its final
+    frame in an extra slot it becomes sampleable and takes the largest priority; the
+    extra slot starts nothing and has priority 0. Returns (buffer, slots written per env)."""
+    old = buffer.frames
+    num_envs, slots = old.starts.shape
+    new, written = frames.cut(old, final_frame)
+    envs = jnp.arange(num_envs)
+    opened = written > 0
+    drop = buffer.tree.num_leaves
+    leaf = lambda slot: jnp.where(opened, envs * slots + slot, drop)
+    tree = prioritized.tree_set(buffer.tree, leaf((old.position - 1) % slots),
+                                jnp.broadcast_to(buffer.max_priority, (num_envs,)))
+    tree = prioritized.tree_set(tree, leaf(old.position), jnp.zeros((num_envs,), jnp.float32))
+    return buffer.replace(frames=new, tree=tree), written
