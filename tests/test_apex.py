@@ -331,11 +331,12 @@ def test_two_actors_and_a_learner_learn_the_known_q_of_a_two_step_probe(local_ra
 PROBE_GAMMA = 0.9
 
 
-def _probe_run(config, total_steps=4_000, eval_period=None):
+def _probe_run(config, total_steps=4_000, eval_period=None, **agent_options):
     """An Ape-X run on the two-step probe. Built directly: make_configs knows env ids
     only; the env here is a factory."""
     agent = dqn.DQNConfig(gamma=PROBE_GAMMA, hidden_sizes=(16,), batch_size=32,
-                          learning_starts=200, train_period=2, target_update_period=100)
+                          learning_starts=200, train_period=2, target_update_period=100,
+                          **agent_options)
     train = qlearn.TrainConfig(env="TwoStepProbe", loop="host", num_envs=4,
                                total_steps=total_steps,
                                eval_period=eval_period or total_steps // 2,
@@ -347,6 +348,23 @@ def _probe_run(config, total_steps=4_000, eval_period=None):
     finally:
         trainer.close()
     return trainer, view, history
+
+
+@pytest.mark.learning
+@pytest.mark.slow
+def test_prioritised_lock_step_run_learns_the_probe_and_sends_priorities_back(local_ray):
+    # Prioritised replay across two actors and two shards, with 2-step windows: the
+    # actors give initial priorities, the learner weights its updates and sends new
+    # priorities back; lock-step, so the outcome is the seed's. The probe's Q is known.
+    config = apex.ApexConfig(num_actors=2, num_replay_shards=2, lock_step=True,
+                             param_sync_period=64)
+    trainer, view, history = _probe_run(config, prioritized_replay=True, n_step=2)
+    params = jax.tree_util.tree_map(lambda x: x[0], view.agent.params)
+    q = np.asarray(trainer.agent.network.apply(params, np.array([[0.0], [1.0]], np.float32)))
+    np.testing.assert_allclose(q, [[0.9, 0.9], [1.0, 1.0]], atol=0.02)
+    assert history[-1]["eval_return_mean"][0] == pytest.approx(1.0)
+    calls = [shard["priority_updates"] for shard in trainer.final_report["shards"]]
+    assert len(calls) == 2 and min(calls) > 0
 
 
 @pytest.mark.learning
@@ -417,6 +435,37 @@ def test_lock_step_apex_run_resumes_from_its_checkpoint(local_ray, tmp_path):
                             [r["eval_return_mean"] for r in whole.metrics[:1]])
     config = json.loads((tmp_path / "cut" / "config.json").read_text())
     assert config["distributed"]["lock_step"] is True
+
+
+@pytest.mark.edge
+@pytest.mark.slow
+def test_free_prioritised_apex_run_resumes_to_its_end(local_ray, tmp_path):
+    # Running free (the default), with prioritised shards: interrupted at a checkpoint
+    # inside the run, the resumed run restores the shards' sum trees and runs to its
+    # end. Judged on counts only (what the learner saw depends on scheduling); the lag
+    # bound keeps the actors from finishing the run while the learner compiles.
+    import os
+    import signal
+
+    from qlearn.errors import TrainingInterrupted
+
+    options = dict(env="CartPole-v1", distributed="apex", num_actors=2, num_envs=4,
+                   total_steps=4_096, eval_period=1_024, checkpoint_period=512,
+                   max_lag_steps=256, learning_starts=128, num_eval_episodes=1,
+                   num_heldout_states=16, prioritized_replay=True, n_step=2)
+    seen = []
+
+    def interrupt(rows):
+        seen.extend(rows)
+        if rows[0]["step"] >= 1_024:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    with pytest.raises(TrainingInterrupted):
+        qlearn.train(out=tmp_path / "run", on_chunk=interrupt, **options)
+    assert seen[-1]["step"] < 4_096  # interrupted inside the run
+    resumed = qlearn.resume(tmp_path / "run")
+    steps = [row["step"] for row in resumed.metrics]
+    assert steps[-1] >= 4_096 and steps == sorted(steps) and len(steps) >= 2
 
 
 def _dummy_window(window_steps, num_envs):

@@ -353,12 +353,11 @@ def test_host_loop_learns_with_every_part_and_reprioritises():
 
 
 @pytest.mark.edge
-def test_apex_refuses_prioritized_replay_in_one_line():
+def test_apex_takes_every_rainbow_part():
+    # Ape-X's shards are prioritised too (tests/test_apex_priorities.py); every part
+    # of Rainbow passes its checks there.
     from qlearn.distributed.apex import ApexConfig
-    from qlearn.errors import ConfigError
     from qlearn.loops.train_config import TrainConfig
 
-    with pytest.raises(ConfigError, match="prioritized_replay") as refused:
-        ApexConfig().validate(qlearn.DQNConfig(prioritized_replay=True), TrainConfig())
-    assert "\n" not in str(refused.value)
-    ApexConfig().validate(qlearn.DQNConfig(), TrainConfig())  # uniform replay is fine
+    ApexConfig().validate(qlearn.DQNConfig(**{**qlearn.presets.PRESETS["rainbow"]["agent"],
+                                              "buffer_size": 20_000}), TrainConfig())

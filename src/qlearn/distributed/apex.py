@@ -33,6 +33,10 @@ Layout (one Ray process each)::
   host loop does, ``updates_per_call`` at a time (one jitted ``lax.scan``), with the next
   sample request in flight while it updates. Sampling across actors and shards is uniform
   over stored transitions (each batch slot picks a sub-buffer in proportion to its size).
+  With ``prioritized_replay`` it is proportional to priority over all of them (each slot
+  picks a shard, then a sub-buffer, by priority total); the actors give new windows their
+  initial priorities, the learner weights each update by importance and sends the new
+  priorities back to the shards (``apex_workers``).
   The target network is updated when the learner's clock (learning_starts + updates x
   train_period / num_gradient_steps, in env steps) crosses a multiple of
   ``target_update_period`` (the host loop's cadence; the accepted count stands still
@@ -62,13 +66,17 @@ import time
 import uuid
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from qlearn.distributed import ray_runtime
 from qlearn.distributed.apex_config import ApexConfig, sub_buffer_capacity
 from qlearn.distributed.apex_checkpoint import ApexCheckpoints, ApexState
 from qlearn.distributed.apex_workers import (Actor, ReplayShard, actor_epsilons,
-                                             choose_sources, jax_cache_options, ray_module)
+                                             choose_sources, jax_cache_options,
+                                             minimal_replay, pick_sources, ray_module,
+                                             take_sources)
+from qlearn.replay import prioritized
 from qlearn.loops import host, interfaces, skeleton
 
 # Seconds without any accepted window after which the driver gives up.
@@ -92,9 +100,8 @@ class ApexTrainer(ApexCheckpoints, interfaces.Trainer):
         self.source = train_config.env if env is None else env
         # The driver's own HostTrainer evaluates, holds the held-out states and builds
         # the agent; its replay is never used, so it is made minimal.
-        self.local = host.HostTrainer(
-            dataclasses.replace(agent_config, buffer_size=agent_config.batch_size),
-            train_config, env, replay="uniform")
+        self.local = host.HostTrainer(minimal_replay(agent_config, train_config.num_envs),
+                                      train_config, env, replay="uniform")
         self._set_up(agent_config, train_config, self.local.agent)
         self.observation_shape = self.local.observation_shape
         self.sizes = dataclasses.replace(self.sizes, collect_steps=apex.window_steps,
@@ -107,7 +114,8 @@ class ApexTrainer(ApexCheckpoints, interfaces.Trainer):
         self.shard_actors = [[i for i in range(apex.num_actors) if self.shard_of[i] == j]
                              for j in range(apex.num_replay_shards)]
         self.extra_config = {"distributed": {"kind": "apex", **dataclasses.asdict(apex)}}
-        self._learn = jax.jit(self._learn_impl)
+        self.prioritized = getattr(agent_config, "prioritized_replay", False)
+        self._learn = jax.jit(self._learn_prioritized if self.prioritized else self._learn_impl)
         self._update_target = jax.jit(self.agent.update_target)
         self.actors, self.shards, self.run_refs = [], [], []
         self._ray_started = False
@@ -171,6 +179,9 @@ class ApexTrainer(ApexCheckpoints, interfaces.Trainer):
         if state.restored:  # a checkpoint's state: its shards, then new actors
             self._start(state, hyperparams, state.snapshots)
             state.restored, state.snapshots = False, None
+            # the stall clock starts now (a restored state's is 0: every resumed free
+            # run stopped at once with "no window accepted")
+            state.last_progress = time.monotonic()
         planned_end = start + num_iterations * self.sizes.iteration_steps
         end = max(planned_end, state.step)
         target = None  # updates to finish the chunk with, fixed once the end is reached
@@ -272,8 +283,14 @@ class ApexTrainer(ApexCheckpoints, interfaces.Trainer):
         sizes = np.asarray([stats["size"] for _, stats in replies], np.float32)
         stacked = jax.tree_util.tree_map(lambda *x: np.stack(x), *[b for b, _ in replies])
         state.key, choose_key = jax.random.split(state.key)
-        state.agent, loss_sum = self._learn(state.agent, hyperparams, stacked, sizes,
-                                            choose_key)
+        if self.prioritized:
+            totals = np.asarray([stats["priority_total"] for _, stats in replies], np.float32)
+            state.agent, loss_sum, shard, new = self._learn(
+                state.agent, hyperparams, stacked, totals, sizes, choose_key, state.step)
+            self._send_priorities(np.asarray(shard), jax.device_get(new))
+        else:
+            state.agent, loss_sum = self._learn(state.agent, hyperparams, stacked, sizes,
+                                                choose_key)
         covered_before = self._covered(state.updates)
         state.updates += m
         state.book = skeleton.count_losses(state.book, loss_sum, m)
@@ -295,6 +312,44 @@ class ApexTrainer(ApexCheckpoints, interfaces.Trainer):
         """``updates_per_call`` gradient steps (a scan) on batches [S, M, B, ...]."""
         return skeleton.gradient_steps(self.agent, agent_state, hyperparams,
                                        choose_sources(stacked, sizes, key), lambda b: b)
+
+    def _learn_prioritized(self, agent_state, hyperparams, stacked, totals, sizes, key,
+                           step):
+        """``updates_per_call`` gradient steps on prioritised batches [S, M, B, ...]: each
+        slot takes shard s with probability totals[s] / sum, so a window's probability
+        over all shards is its priority / the sum of all; its importance weight is
+        (N P)^-beta over the batch maximum (N: the stored transitions, beta at ``step``).
+        The M batches are drawn before the first update, so the updates of a call see
+        the priorities of its start. Returns (agent state, loss sum, each slot's shard
+        [M, B], and the slots' sources, indices, draw counts and new priorities)."""
+        shard = pick_sources(totals, key, stacked["priority"].shape[1:3])
+        picked = take_sources(stacked, shard)
+        weights = global_importance_weights(picked["priority"], totals, sizes,
+                                            self.agent.importance_exponent(hyperparams, step))
+        batches = picked["window"].replace(weights=weights)
+
+        def one(carry, batch):
+            agent_state, loss_sum = carry
+            agent_state, loss, priorities = self.agent.update_with_priorities(
+                agent_state, hyperparams, batch)
+            return (agent_state, loss_sum + loss), priorities
+
+        (agent_state, loss_sum), priorities = jax.lax.scan(
+            one, (agent_state, jnp.zeros((), jnp.float32)), batches)
+        new = {"source": picked["source"], "indices": batches.indices,
+               "drawn_at": picked["drawn_at"], "priorities": priorities}
+        return agent_state, loss_sum, shard, new
+
+    def _send_priorities(self, shard, new: dict) -> None:
+        """Each shard's slots' new priorities (the others' marked -1). Not awaited: a
+        shard runs its calls in the order the driver sent them, so every sample request
+        sent after this sees them (the one already in flight does not)."""
+        flat = {name: np.asarray(value).reshape(-1) for name, value in new.items()}
+        shard = shard.reshape(-1)
+        for j, handle in enumerate(self.shards):
+            handle.update_priorities.remote(np.where(shard == j, flat["source"], -1),
+                                            flat["indices"], flat["drawn_at"],
+                                            flat["priorities"])
 
     def _publish(self, state: ApexState, force: bool = False) -> None:
         version = state.updates // self.apex.updates_per_publish
@@ -353,6 +408,15 @@ class ApexTrainer(ApexCheckpoints, interfaces.Trainer):
             if self._ray_started:
                 ray_runtime.shutdown()
                 self._ray_started = False
+
+
+def global_importance_weights(priority, totals, sizes, beta):
+    """Importance weights [M, B] of windows drawn from several shards by priority: a
+    window's probability is its ``priority`` over the sum of the shards' ``totals``, N is
+    the sum of their ``sizes``; (N P)^-beta over each batch's maximum."""
+    probabilities = priority / jnp.maximum(jnp.sum(totals), jnp.finfo(jnp.float32).tiny)
+    return jax.vmap(prioritized.importance_weights, in_axes=(0, None, None))(
+        probabilities, jnp.maximum(jnp.sum(sizes), 1.0), beta)
 
 
 def make_trainer(agent_config, train_config, apex: ApexConfig, env=None) -> ApexTrainer:

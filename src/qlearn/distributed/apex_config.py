@@ -72,9 +72,6 @@ class ApexConfig:
                 "must be a string")
         require(isinstance(self.lock_step, bool), "lock_step", self.lock_step,
                 "must be true or false")
-        require(not getattr(agent_config, "prioritized_replay", False), "prioritized_replay",
-                True, "is not available with Ape-X yet (its replay shards sample uniformly); "
-                "use the jax_native or host loop")
         period = agent_config.train_period
         require(self.max_lag_steps == 0 or self.max_lag_steps >= period, "max_lag_steps",
                 self.max_lag_steps, f"must be 0 (unbounded) or >= train_period ({period}), "

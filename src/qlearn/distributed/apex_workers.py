@@ -10,6 +10,14 @@ learner and the layout of a run are in ``qlearn.distributed.apex``.
   each window once, counts accepted env steps, cuts an actor's trajectory where it
   restarted or lost a window, applies back-pressure and serves batches and the newest
   parameters' reference.
+* With prioritised replay (Horgan et al. 2018's design) each buffer is a
+  ``qlearn.replay.prioritized`` one; the actor computes the priority of every n-step
+  window its rows complete (the TD error with its local parameters, which stand in for
+  the target network too) and ships it with the window; a batch slot draws an actor's
+  buffer in proportion to its priority total, then a window in proportion to its
+  priority, and carries that priority, so the learner can weight it by its probability
+  over all shards; the learner's new priorities come back through
+  ``update_priorities``, dropped for slots rewritten since the draw.
 
 Counts are env steps.
 """
@@ -30,7 +38,8 @@ from qlearn.agents.registry import traced_hyperparams
 from qlearn.distributed import ray_runtime
 from qlearn.distributed.apex_config import ApexConfig
 from qlearn.loops import host
-from qlearn.loops.host_replay import UniformReplay, cut_newest_rows
+from qlearn.loops.host_replay import UniformReplay, completed_windows, cut_newest_rows
+from qlearn.replay import prioritized
 
 
 def ray_module():
@@ -72,6 +81,14 @@ def _apply_jax_options(options: dict | None) -> None:
             jax.config.update(name, value)
 
 
+def minimal_replay(agent_config, num_envs: int):
+    """``agent_config`` with the smallest replay a process that never samples from its
+    own may have (the driver's and the actors' HostTrainers): batch_size slots, or
+    n_step x num_envs if more (a prioritised buffer needs its windows' reach)."""
+    size = max(agent_config.batch_size, getattr(agent_config, "n_step", 1) * num_envs)
+    return dataclasses.replace(agent_config, buffer_size=size)
+
+
 # A shard's counts that a checkpoint keeps (ints).
 SHARD_COUNTS = ("accepted_steps", "rejected", "dropped_at_stop", "cuts", "finished_count")
 
@@ -107,13 +124,16 @@ class ReplayShard:
         self.rejected = 0  # duplicates and windows of an older incarnation
         self.dropped_at_stop = 0
         self.cuts = 0
+        self.priority_updates = 0  # update_priorities calls (the learner's)
         self.finished_return_sum, self.finished_count = 0.0, 0
         self.allowed_steps = math.inf
         self.stopping = False
         self.params_version, self.params_refs = -1, None
+        self.prioritized = getattr(agent.config, "prioritized_replay", False)
         self._add = jax.jit(self.replay.add_window, donate_argnums=0)
         self._cut = jax.jit(cut_newest_rows, static_argnums=1, donate_argnums=0)
         self._sample = jax.jit(self._sample_impl, static_argnums=2)
+        self._update = jax.jit(self._update_impl, donate_argnums=0)
 
     # ----- actors' side ------------------------------------------------------------------
     def register(self, actor_id: int) -> int:
@@ -173,21 +193,55 @@ class ReplayShard:
         self.allowed_steps = allowed_steps
         out = {"accepted_steps": self.accepted_steps, "size": self.size(),
                "finished_return_sum": self.finished_return_sum,
-               "finished_count": self.finished_count, "rejected": self.rejected}
+               "finished_count": self.finished_count, "rejected": self.rejected,
+               "priority_total": self.priority_total()}
         self.finished_return_sum, self.finished_count = 0.0, 0
         return out
 
     def size(self) -> int:
-        return int(sum(int(b.size) for b in self.buffers.values()))
+        return int(sum(int(ring(b).size) for b in self.buffers.values()))
+
+    def priority_total(self) -> float:
+        """The sum of every stored priority (0 without prioritised replay)."""
+        if not self.prioritized:
+            return 0.0
+        return float(sum(float(b.tree.total()) for b in self.buffers.values()))
 
     def _sample_impl(self, buffers, key, num_batches: int):
-        """num_batches batches; each slot from an actor's buffer in proportion to its size."""
+        """num_batches batches; each slot from an actor's buffer in proportion to its size
+        (prioritised: to its priority total, and the Window comes in a dict with each
+        window's ``priority``, ``source`` buffer and the buffer's ``drawn_at`` count)."""
         choose_key, *actor_keys = jax.random.split(key, len(buffers) + 1)
-        per_actor = [jax.vmap(lambda k, b=b: self.agent.sample(b, k, self.num_envs))(
-            jax.random.split(k, num_batches)) for b, k in zip(buffers, actor_keys)]
+
+        def draw(source, buffer, k):
+            if not self.prioritized:
+                return self.agent.sample(buffer, k, self.num_envs)
+            window = self.agent.sample(buffer, k, self.num_envs, 1.0)  # weights: learner's
+            return {"window": window.replace(weights=None),
+                    "priority": buffer.tree.leaves()[window.indices],
+                    "source": jnp.full(window.indices.shape, source, jnp.int32),
+                    "drawn_at": jnp.broadcast_to(buffer.num_added, window.indices.shape)}
+
+        per_actor = [jax.vmap(lambda k, i=i, b=b: draw(i, b, k))(jax.random.split(k, num_batches))
+                     for i, (b, k) in enumerate(zip(buffers, actor_keys))]
         stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *per_actor)  # [A, M, B..]
-        sizes = jnp.stack([b.size for b in buffers]).astype(jnp.float32)
-        return choose_sources(stacked, sizes, choose_key)
+        weights = jnp.stack([b.tree.total() if self.prioritized else
+                             b.size.astype(jnp.float32) for b in buffers])
+        return choose_sources(stacked, weights, choose_key)
+
+    def update_priorities(self, source, indices, drawn_at, priorities) -> None:
+        """The learner's new priorities [K] for the slots ``indices`` of the buffers
+        ``source`` (positions in ``actor_ids``; -1: not this shard's), drawn when the
+        buffer had ``drawn_at`` transitions; a slot rewritten since keeps its priority."""
+        self.priority_updates += 1
+        for position, actor in enumerate(self.actor_ids):
+            mine = np.where(np.asarray(source) == position, np.asarray(indices), -1)
+            self.buffers[actor] = self._update(self.buffers[actor], mine,
+                                               np.asarray(drawn_at), np.asarray(priorities))
+
+    @staticmethod
+    def _update_impl(buffer, indices, drawn_at, priorities):
+        return prioritized.update_unless_rewritten(buffer, indices, drawn_at, priorities)
 
     def sample(self, num_batches: int, key, allowed_steps: float = math.inf):
         """(batches [num_batches, batch, ...] as numpy, or None while empty; stats)."""
@@ -206,7 +260,7 @@ class ReplayShard:
         """Everything counted, for the driver's summary and the tests."""
         return {"accepted": list(self.accepted), "accepted_steps": self.accepted_steps,
                 "rejected": self.rejected, "dropped_at_stop": self.dropped_at_stop,
-                "cuts": self.cuts,
+                "cuts": self.cuts, "priority_updates": self.priority_updates,
                 "incarnation": dict(self.incarnation), "size": self.size()}
 
     # ----- checkpoints (``qlearn.distributed.apex_checkpoint``) ----------------------------
@@ -241,17 +295,31 @@ class ReplayShard:
         return jax.device_get(self.buffers[actor_id])
 
 
-def choose_sources(stacked, sizes, key):
-    """Per slot of [S, M, B, ...] pick source s with probability sizes[s] / sum; -> [M, B, ...]."""
-    num_sources = sizes.shape[0]
-    leaf = jax.tree_util.tree_leaves(stacked)[0]
-    if num_sources == 1:
-        return jax.tree_util.tree_map(lambda x: x[0], stacked)
-    m, b = leaf.shape[1], leaf.shape[2]
-    logits = jnp.where(sizes > 0, jnp.log(jnp.maximum(sizes, 1.0)), -jnp.inf)
-    source = jax.random.categorical(key, logits, shape=(m, b))
+def ring(buffer):
+    """The ring buffer of a shard's buffer (a prioritised one's ``replay``)."""
+    return buffer.replay if prioritized.is_prioritized(buffer) else buffer
+
+
+def pick_sources(weights, key, shape):
+    """For each slot of ``shape`` a source s drawn with probability weights[s] / sum."""
+    if weights.shape[0] == 1:
+        return jnp.zeros(shape, jnp.int32)
+    logits = jnp.where(weights > 0, jnp.log(jnp.where(weights > 0, weights, 1.0)), -jnp.inf)
+    return jax.random.categorical(key, logits, shape=shape).astype(jnp.int32)
+
+
+def take_sources(stacked, source):
+    """[S, M, B, ...] -> [M, B, ...]: slot (m, b) from source ``source[m, b]``."""
+    m, b = source.shape
     rows, cols = jnp.arange(m)[:, None], jnp.arange(b)[None, :]
     return jax.tree_util.tree_map(lambda x: x[source, rows, cols], stacked)
+
+
+def choose_sources(stacked, weights, key):
+    """Per slot of [S, M, B, ...] pick source s with probability weights[s] / sum (the
+    sources' sizes, or priority totals); -> [M, B, ...]."""
+    leaf = jax.tree_util.tree_leaves(stacked)[0]
+    return take_sources(stacked, pick_sources(weights, key, leaf.shape[1:3]))
 
 
 class Actor:
@@ -275,10 +343,13 @@ class Actor:
         # The actor keeps no replay and evaluates nothing: minimal sizes for those.
         config = dataclasses.replace(train_config, seed=seed, num_eval_episodes=1,
                                      num_heldout_states=1)
-        self.trainer = host.HostTrainer(
-            dataclasses.replace(agent_config, buffer_size=agent_config.batch_size), config,
-            env, replay="uniform")
+        self.trainer = host.HostTrainer(minimal_replay(agent_config, train_config.num_envs),
+                                        config, env, replay="uniform")
         self.hyperparams = actor_hyperparams(traced_hyperparams(agent_config), epsilon)
+        self.prioritized = getattr(agent_config, "prioritized_replay", False)
+        self.n_step = getattr(agent_config, "n_step", 1)
+        self.tail = None  # the newest n_step - 1 rows sent (their windows complete later)
+        self._priorities = jax.jit(self._priorities_impl)
         self.state = self.trainer.init(self.hyperparams)
         self.state.buffer = None
         self.params_version = -1
@@ -301,6 +372,8 @@ class Actor:
         whether a parameter pull is due)."""
         state, before = self.state, self.state.step
         window = self.trainer.collect_window(state, self.hyperparams, self.apex.window_steps)
+        if self.prioritized:
+            window["priority"] = self._window_priorities(window)
         meta = {"actor_id": self.actor_id, "incarnation": self.incarnation,
                 "sequence": self.sequence,
                 "finished_return_sum": state.book.finished_return_sum,
@@ -311,6 +384,28 @@ class Actor:
         self.sent_steps += state.step - before
         period = self.apex.param_sync_period
         return ref, state.step // period > before // period
+
+    def _window_priorities(self, window: dict) -> np.ndarray:
+        """Priorities [steps, num_envs] of the n-step windows the rows of ``window``
+        complete (row k's: the window from row k - n + 1 to row k), from the newest
+        n - 1 rows sent before and this window's; NaN where a window reaches back
+        before this incarnation's first row (the shard gives those the maximum)."""
+        keep = self.n_step - 1
+        if self.tail is None:  # rows before the first: zeros, not valid
+            self.tail = {k: np.zeros_like(v[:1].repeat(keep, 0)) for k, v in window.items()}
+        rows = {k: np.concatenate([self.tail[k], window[k]]) for k in window}
+        self.tail = {k: v[len(v) - keep:] for k, v in rows.items()}
+        return np.asarray(self._priorities(self.state.agent.params, self.hyperparams, rows))
+
+    def _priorities_impl(self, params, hyperparams, rows):
+        """|TD error|^alpha + eps of the completed windows, with the actor's parameters
+        as both online and target network (an actor holds one copy)."""
+        agent = self.trainer.agent
+        windows, whole = completed_windows(rows, self.n_step, hyperparams["gamma"])
+        _, errors = agent.loss(params, params, hyperparams, windows)
+        priority = prioritized.priority(errors, hyperparams["priority_exponent"])
+        steps = rows["valid"].shape[0] - self.n_step + 1
+        return jnp.where(whole, priority, jnp.nan).reshape((steps, -1))
 
     def send_window(self) -> dict:
         """Lock-step mode: one window, stored by the shard before this returns; then the

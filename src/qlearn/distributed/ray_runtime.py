@@ -85,8 +85,12 @@ def _start_local(field: str, value, options: dict) -> str:
     # The client is another process than the head: Ray's token authentication would
     # refuse it; a local instance this process owns runs without (unless asked for).
     os.environ.setdefault("RAY_AUTH_MODE", "disabled")
+    # Its own session: a Ctrl-C at the terminal reaches only the driver, which stops the
+    # run and then this host (the host's own KeyboardInterrupt traceback once showed
+    # after "qlearn: interrupted").
     process = subprocess.Popen([sys.executable, "-c", _HOST_CODE, json.dumps(options)],
-                               stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+                               stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                               start_new_session=True)
     ready, _, _ = select.select([process.stdout], [], [], _START_TIMEOUT_S)
     line = process.stdout.readline() if ready else ""
     reply = json.loads(line) if line.startswith("{") else {"error": "no reply"}

@@ -30,6 +30,29 @@ def transition(**fields) -> uniform.Transition:
     return uniform.Transition(**{k: v for k, v in fields.items() if k in _TRANSITION_FIELDS})
 
 
+def row_transitions(rows, gamma) -> uniform.Transition:
+    """The Transitions of window rows (any leading axes): the discount is gamma where the
+    step did not terminate, 0 where it did (a truncation bootstraps)."""
+    return transition(obs=rows["obs"], action=rows["action"], reward=rows["reward"],
+                      discount=gamma * (1.0 - jnp.asarray(rows["terminated"], jnp.float32)),
+                      next_obs=rows["next_obs"], action_prob=rows["action_prob"],
+                      last=rows["last"])
+
+
+def completed_windows(rows, n_step: int, gamma) -> tuple[uniform.Window, jax.Array]:
+    """The n-step windows that rows [L, num_envs, ...] complete, as replay would draw
+    them: window k (k < L - n + 1) of env e starts at row k and ends at row k + n - 1,
+    continuing until a row marked ``last``. Returns (the windows [(L - n + 1) * num_envs,
+    n, ...], in row-major order (k, e), and whether each is whole: every row valid)."""
+    starts = rows["valid"].shape[0] - n_step + 1
+    take = lambda x: jnp.stack([x[k:k + starts] for k in range(n_step)], axis=2)
+    flat = lambda x: x.reshape((-1,) + x.shape[2:])  # [starts, E, n, ...] -> [starts*E, ...]
+    steps = {name: flat(take(jnp.asarray(rows[name]))) for name in rows}
+    continues = ~steps["last"]
+    window = uniform.Window(row_transitions(steps, gamma), continues.at[:, -1].set(False))
+    return window, jnp.all(steps["valid"], axis=1)
+
+
 class UniformReplay:
     """``qlearn.replay.uniform`` fed a window of [steps, num_envs] rows, some invalid.
 
@@ -52,14 +75,14 @@ class UniformReplay:
         return uniform.init(example, capacity)
 
     def add_window(self, buffer, window, gamma):
+        """Add the valid rows of ``window`` in order. A prioritised buffer takes the
+        window's ``priority`` [steps, num_envs] when it has one (row k's: the priority
+        of the n-step window that row k completes; NaN: the maximum)."""
         def add_step(buffer, row):
-            transitions = transition(
-                obs=row["obs"], action=row["action"], reward=row["reward"],
-                discount=gamma * (1.0 - row["terminated"].astype(jnp.float32)),
-                next_obs=row["next_obs"], action_prob=row["action_prob"], last=row["last"])
+            transitions = row_transitions(row, gamma)
             if prioritized.is_prioritized(buffer):
                 return prioritized.add_masked(buffer, transitions, row["valid"],
-                                              add_masked), None
+                                              add_masked, row.get("priority")), None
             return add_masked(buffer, transitions, row["valid"]), None
 
         return jax.lax.scan(add_step, buffer, window)[0]

@@ -20,6 +20,8 @@ priority is set only once all of them are written: the slot ``reach = (n-1) * st
 writes back receives max priority when a new transition is added, the new slot gets 0
 (it also removes an overwritten slot's old priority). So every slot with a priority
 starts a fully written window, as ``uniform.sample_windows`` guarantees for its draws.
+A writer that knows better than the maximum (Ape-X's actors, which compute each
+window's TD error as it completes) gives the completed windows' priorities instead.
 """
 
 from __future__ import annotations
@@ -123,8 +125,13 @@ def init(example: uniform.Transition, capacity: int, reach: int = 0) -> Prioriti
                              jnp.ones((), jnp.float32), jnp.zeros((), jnp.int32), reach)
 
 
-def _prioritise_new(buffer: PrioritizedBuffer, replay, valid, count) -> PrioritizedBuffer:
-    """The tree after writing ``count`` transitions (rows of ``valid`` [B] in order)."""
+def _prioritise_new(buffer: PrioritizedBuffer, replay, valid, count,
+                    priorities=None) -> PrioritizedBuffer:
+    """The tree after writing ``count`` transitions (rows of ``valid`` [B] in order).
+
+    ``priorities`` [B] (None: all the maximum): row j's is the priority of the window
+    that row j completes (the one starting ``reach`` slots back); NaN takes the maximum.
+    Given priorities raise the running maximum."""
     capacity, reach = buffer.capacity, buffer.reach
     written = buffer.num_added + jnp.cumsum(valid.astype(jnp.int32)) - 1  # counts written
     drop = buffer.tree.num_leaves  # out-of-range index: dropped by tree_set
@@ -134,9 +141,15 @@ def _prioritise_new(buffer: PrioritizedBuffer, replay, valid, count) -> Prioriti
                         jnp.zeros(valid.shape, jnp.float32))
     complete = written - reach  # the window starting there is now written whole
     ready = valid & (complete >= 0)
-    tree = tree_set(tree, jnp.where(ready, complete % capacity, drop),
-                    jnp.broadcast_to(buffer.max_priority, valid.shape))
-    return buffer.replace(replay=replay, tree=tree, num_added=buffer.num_added + count)
+    new = jnp.broadcast_to(buffer.max_priority, valid.shape)
+    max_priority = buffer.max_priority
+    if priorities is not None:
+        given = ready & jnp.isfinite(priorities)
+        new = jnp.where(given, priorities, new)
+        max_priority = jnp.maximum(max_priority, jnp.max(jnp.where(given, priorities, 0.0)))
+    tree = tree_set(tree, jnp.where(ready, complete % capacity, drop), new)
+    return buffer.replace(replay=replay, tree=tree, num_added=buffer.num_added + count,
+                          max_priority=max_priority)
 
 
 def add(buffer: PrioritizedBuffer, batch: uniform.Transition) -> PrioritizedBuffer:
@@ -145,11 +158,14 @@ def add(buffer: PrioritizedBuffer, batch: uniform.Transition) -> PrioritizedBuff
     return _prioritise_new(buffer, uniform.add(buffer.replay, batch), jnp.ones((n,), bool), n)
 
 
-def add_masked(buffer: PrioritizedBuffer, batch, valid, add_rows) -> PrioritizedBuffer:
+def add_masked(buffer: PrioritizedBuffer, batch, valid, add_rows,
+               priorities=None) -> PrioritizedBuffer:
     """Add the rows of ``batch`` where ``valid`` [B] holds with ``add_rows(replay, batch,
-    valid)`` (the host loop's masked add) and prioritise them."""
+    valid)`` (the host loop's masked add) and prioritise them (``priorities``: as
+    ``_prioritise_new``'s)."""
     count = jnp.sum(valid.astype(jnp.int32))
-    return _prioritise_new(buffer, add_rows(buffer.replay, batch, valid), valid, count)
+    return _prioritise_new(buffer, add_rows(buffer.replay, batch, valid), valid, count,
+                           priorities)
 
 
 def priority(errors, alpha):
@@ -206,6 +222,21 @@ def update_priorities(buffer: PrioritizedBuffer, indices, priorities) -> Priorit
     priorities = jnp.asarray(priorities, jnp.float32)
     return buffer.replace(tree=tree_set(buffer.tree, indices, priorities),
                           max_priority=jnp.maximum(buffer.max_priority, jnp.max(priorities)))
+
+
+def update_unless_rewritten(buffer: PrioritizedBuffer, indices, drawn_at,
+                            priorities) -> PrioritizedBuffer:
+    """``update_priorities`` for draws made earlier, when ``num_added`` was ``drawn_at``
+    [B]: a slot written again since its draw holds another transition, so its update is
+    dropped (an index < 0 is dropped too)."""
+    since = buffer.num_added - jnp.asarray(drawn_at, jnp.int32)
+    rewritten = (since >= buffer.capacity) | (
+        jnp.mod(indices - drawn_at, buffer.capacity) < since)
+    keep = (indices >= 0) & ~rewritten
+    priorities = jnp.where(keep, priorities, 0.0)
+    return buffer.replace(
+        tree=tree_set(buffer.tree, jnp.where(keep, indices, -1), priorities),
+        max_priority=jnp.maximum(buffer.max_priority, jnp.max(priorities)))
 
 
 def is_prioritized(buffer: Any) -> bool:
