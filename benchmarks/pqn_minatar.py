@@ -1,0 +1,166 @@
+"""PQN on MinAtar beside purejaxql's pqn_minatar.py, same config; one JSON object per line.
+
+Per game (``--games``), back to back, each a fresh process timed by this parent from
+process start to exit (imports, compiling, training and the evaluations during training
+included), one seed each:
+
+* ``qlearn``: qlearn PQN with purejaxql's ``config/alg/pqn_minatar.yaml`` values (128
+  envs x 32 steps, 2 epochs x 32 minibatches, LayerNorm MinAtar CNN, RAdam lr 5e-4
+  decaying linearly to 0, max grad norm 10, gamma 0.99, lambda 0.65, epsilon 1 -> 0.05
+  over 10% of the run, rewards unscaled), 32 greedy evaluation episodes every 5% of the
+  run; the last one is the final return.
+* ``purejaxql``: their pqn_minatar.py ``+alg=pqn_minatar alg.ENV_NAME=GAME``, run
+  unmodified from ``--peer-dir`` through ``peer_shims/gymnax_5tuple.py`` (gymnax 1.x's
+  step API), with ``alg.TOTAL_TIMESTEPS`` and ``alg.TOTAL_TIMESTEPS_DECAY`` set to
+  ``--steps`` (their config's knob for shorter runs; both decay over the run, as qlearn's
+  do). Their own test during training (128 envs, every 5%) runs as published. Their saved
+  parameters are then evaluated greedily, 32 episodes, with their QNetwork class, in a
+  separate process (not timed).
+
+Both run purejaxql's update count: steps // (128 x 32) updates (5M -> 1,220 updates,
+4,997,120 env steps).
+
+    python benchmarks/pqn_minatar.py --peer-dir /tmp/peers/purejaxql \\
+        --peer-python /tmp/peer-venv/bin/python --steps 5000000
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from pqn import SHIM, _last_json, emit  # noqa: E402
+
+NUM_ENVS, ROLLOUT = 128, 32
+EPISODES = 32
+# purejaxql's pqn_minatar.yaml in qlearn's PQNConfig fields (epsilon decay: 10% of the run)
+CONFIG = dict(network="minatar_cnn", norm="layer_norm", optimizer="radam",
+              learning_rate=5e-4, learning_rate_decay=True, max_grad_norm=10.0, gamma=0.99,
+              td_lambda=0.65, rollout_steps=ROLLOUT, num_epochs=2, num_minibatches=32,
+              epsilon_start=1.0, epsilon_end=0.05, reward_scale=1.0)
+
+
+def child_qlearn(game: str, steps: int) -> None:
+    import qlearn
+    from qlearn.agents.pqn import PQNConfig
+
+    period = max(1, steps // 20 // (NUM_ENVS * ROLLOUT)) * NUM_ENVS * ROLLOUT
+    config = PQNConfig(**CONFIG, epsilon_decay_steps=steps // 10)
+    result = qlearn.train(config, env=game, num_envs=NUM_ENVS, total_steps=steps, seed=0,
+                          eval_period=period, num_eval_episodes=EPISODES, out=None)
+    rows = [r for r in result.metrics if r["eval_return_mean"] == r["eval_return_mean"]]
+    print(json.dumps({"env_steps": rows[-1]["step"], "final_return": rows[-1]["eval_return_mean"],
+                      "evals": [[r["step"], round(r["eval_return_mean"], 2)] for r in rows]}))
+
+
+def child_peer_eval(peer_dir: str, models: str, game: str) -> None:
+    """Under the peer venv: greedy returns of purejaxql's saved parameters."""
+    sys.path.insert(0, peer_dir)
+    import gymnax
+    import jax
+    import jax.numpy as jnp
+    from omegaconf import OmegaConf
+    from purejaxql.pqn_minatar import QNetwork  # their network class, their file
+    from purejaxql.utils.save_load import load_params
+
+    path = next(Path(models).glob("*.safetensors"))
+    config = OmegaConf.load(next(Path(models).glob("*_config.yaml")))
+    env, env_params = gymnax.make(game)  # gymnax 1.x: step returns 6 values
+    network = QNetwork(action_dim=env.action_space(env_params).n,
+                       norm_type=config["NORM_TYPE"], norm_input=config.get("NORM_INPUT", False))
+    init = network.init(jax.random.PRNGKey(0),
+                        jnp.zeros((1, *env.observation_space(env_params).shape)), train=False)
+    variables = {"params": load_params(path), "batch_stats": init["batch_stats"]}
+
+    def episode(key):
+        key, reset_key = jax.random.split(key)
+        obs, state = env.reset(reset_key, env_params)
+
+        def step(carry, _):
+            obs, state, key, total, alive = carry
+            key, step_key = jax.random.split(key)
+            action = jnp.argmax(network.apply(variables, obs[None], train=False)[0])
+            obs, state, reward, terminated, truncated, _ = env.step(step_key, state, action,
+                                                                    env_params)
+            return (obs, state, key, total + reward * alive,
+                    alive & ~(terminated | truncated)), None
+
+        carry = (obs, state, key, jnp.float32(0.0), jnp.bool_(True))
+        return jax.lax.scan(step, carry, None, env_params.max_steps_in_episode)[0][3]
+
+    returns = jax.jit(jax.vmap(episode))(jax.random.split(jax.random.PRNGKey(10_000), EPISODES))
+    print(json.dumps({"final_return": float(returns.mean())}))
+
+
+def run_qlearn(game: str, steps: int) -> None:
+    start = time.perf_counter()
+    proc = subprocess.run([sys.executable, __file__, "--child", "qlearn", "--game", game,
+                           "--steps", str(steps)], capture_output=True, text=True,
+                          env={**os.environ, "QLEARN_CACHE_DIR": ""})
+    row = {"benchmark": "pqn_minatar", "library": "qlearn", "game": game,
+           "wall_s": round(time.perf_counter() - start, 1), "load": os.getloadavg()[0]}
+    if proc.returncode != 0:
+        row["error"] = proc.stderr.strip()[-800:]
+    else:
+        row.update(_last_json(proc.stdout), eval_episodes=EPISODES)
+    emit(row)
+
+
+def run_purejaxql(game: str, steps: int, peer_dir: str, peer_python: str, save: Path) -> None:
+    env = {**os.environ, "PYTHONPATH": peer_dir, "WANDB_MODE": "disabled"}
+    command = [peer_python, str(SHIM), "purejaxql/pqn_minatar.py", "+alg=pqn_minatar",
+               f"alg.ENV_NAME={game}", f"alg.TOTAL_TIMESTEPS={steps}",
+               f"alg.TOTAL_TIMESTEPS_DECAY={steps}", "NUM_SEEDS=1", f"SAVE_PATH={save}"]
+    start = time.perf_counter()
+    proc = subprocess.run(command, capture_output=True, text=True, env=env, cwd=peer_dir)
+    row = {"benchmark": "pqn_minatar", "library": "purejaxql", "game": game,
+           "command": " ".join(command[2:]), "wall_s": round(time.perf_counter() - start, 1),
+           "load": os.getloadavg()[0]}
+    took = re.search(r"Took ([0-9.]+) seconds", proc.stdout)
+    if proc.returncode != 0 or took is None:
+        row["error"] = (proc.stderr or proc.stdout).strip()[-800:]
+        return emit(row)
+    row["took_s"] = round(float(took.group(1)), 1)
+    evaluation = subprocess.run([peer_python, __file__, "--child", "peer-eval", "--game", game,
+                                 "--peer-dir", peer_dir, "--models", str(save / game)],
+                                capture_output=True, text=True, env=env)
+    if evaluation.returncode != 0:
+        row["eval_error"] = evaluation.stderr.strip()[-800:]
+    else:
+        row.update(_last_json(evaluation.stdout), eval_episodes=EPISODES)
+    emit(row)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--games", nargs="+",
+                        default=["Breakout-MinAtar", "SpaceInvaders-MinAtar"])
+    parser.add_argument("--steps", type=int, default=5_000_000)
+    parser.add_argument("--peer-dir", default="/tmp/peers/purejaxql")
+    parser.add_argument("--peer-python", default="/tmp/peer-venv/bin/python")
+    parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--game", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--models", default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    steps = args.steps // (NUM_ENVS * ROLLOUT) * NUM_ENVS * ROLLOUT
+    if args.child == "qlearn":
+        return child_qlearn(args.game, steps)
+    if args.child == "peer-eval":
+        return child_peer_eval(args.peer_dir, args.models, args.game)
+    peer_dir = str(Path(args.peer_dir).resolve())
+    save = Path(tempfile.mkdtemp(prefix="purejaxql-minatar-"))
+    for game in args.games:
+        run_qlearn(game, steps)
+        run_purejaxql(game, args.steps, peer_dir, args.peer_python, save)
+
+
+if __name__ == "__main__":
+    main()
