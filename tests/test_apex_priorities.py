@@ -11,7 +11,7 @@ from qlearn.agents import dqn
 from qlearn.distributed import apex_workers
 from qlearn.loops import host_replay
 from qlearn.replay import prioritized
-from test_apex import NUM_ENVS, FakeActor
+from test_apex_shard import NUM_ENVS, FakeActor
 
 GAMMA = 0.9
 
