@@ -1,14 +1,18 @@
-"""The sweep that chose DQN's defaults on CartPole-v1; prints one JSON object per line and
-a Markdown table at the end.
+"""The sweeps that chose DQN's defaults (CartPole-v1) and its classic-control presets; one
+JSON object per line and a Markdown table at the end.
 
-Each candidate is a set of changes to DQNConfig's defaults, run for the default 100k env
-steps with 20 seeds vmapped in one program (a fresh process each), 20 greedy evaluation
-episodes every 2,000 steps. A candidate is judged on the END of the run, as issue 15
-asks: how many seeds' final evaluation is >= 475, and how many seeds' last five
-evaluations average >= 450 (goals: 19 and 18 of 20).
+Each candidate is a set of changes to a base config (``TASKS[env]["base"]``: for CartPole
+the defaults before its sweep, for the others qlearn's defaults with the RL Zoo's
+exploration), run for the task's env steps with its seeds vmapped in one program (a
+fresh process each), 20 greedy evaluation episodes every ``eval_period`` steps. A
+candidate is judged on the END of the run, as issue 15 asks: how many seeds' final
+evaluation reaches the goal (CartPole: >= 475 in 19 of 20 seeds, and the last five
+evaluations averaging >= 450 in 18 of 20; Acrobot-v1: >= -80, the RL Zoo's score, in 8
+of 10 seeds).
 
-    python benchmarks/defaults.py                  # every candidate
-    python benchmarks/defaults.py --only 0,5       # some of them (indices of CANDIDATES)
+    python benchmarks/defaults.py                        # CartPole, every candidate
+    python benchmarks/defaults.py --only 0,5             # some of them (indices)
+    python benchmarks/defaults.py --env Acrobot-v1 --seed 1000 --only 3
 """
 
 from __future__ import annotations
@@ -20,15 +24,12 @@ import subprocess
 import sys
 import time
 
-SEEDS = 20
-STEPS = 100_000
-
-# The defaults before this sweep (lr 1e-2 constant, no norm, target copy every 400 env
-# steps; squared loss, buffer 20k, one update per 16 env steps, 16 envs as today); each
-# candidate changes some of them.
+# CartPole-v1: the defaults before its sweep (lr 1e-2 constant, no norm, target copy every
+# 400 env steps; squared loss, buffer 20k, one update per 16 env steps, 16 envs as today);
+# each candidate changes some of them.
 BEFORE = dict(learning_rate=1e-2, learning_rate_decay=False, norm="none",
               target_update_period=400)
-CANDIDATES = [
+CARTPOLE = [
     dict(BEFORE),
     dict(BEFORE, loss="huber"),
     dict(BEFORE, buffer_size=50_000, target_update_period=1_000),
@@ -48,9 +49,31 @@ CANDIDATES = [
     dict(BEFORE, learning_rate_decay=True, norm="layer_norm", learning_rate=5e-3,
          buffer_size=10_000, target_update_period=200),
 ]
+# Acrobot-v1: qlearn's defaults with the RL Zoo's exploration (epsilon 1 -> 0.1 over the
+# first 12% of the 100k steps); the zoo's network is 256-256.
+ZOO_EXPLORATION = dict(epsilon_decay_steps=12_000, epsilon_end=0.1)
+ACROBOT = [
+    dict(ZOO_EXPLORATION),
+    dict(ZOO_EXPLORATION, train_period=4),
+    dict(ZOO_EXPLORATION, train_period=8),
+    dict(ZOO_EXPLORATION, train_period=8, hidden_sizes=(256, 256)),
+    dict(ZOO_EXPLORATION, train_period=4, hidden_sizes=(256, 256),
+         learning_rate=1e-3),  # chosen: the acrobot preset
+    dict(ZOO_EXPLORATION, train_period=4, learning_rate=1e-3),
+    dict(ZOO_EXPLORATION, train_period=4, target_update_period=500),
+    dict(ZOO_EXPLORATION, n_step=3),
+    dict(ZOO_EXPLORATION, train_period=4, n_step=3),
+    dict(ZOO_EXPLORATION, train_period=4, loss="huber", epsilon_end=0.01),
+]
+TASKS = {
+    "CartPole-v1": dict(base=BEFORE, candidates=CARTPOLE, seeds=20, steps=100_000,
+                        eval_period=2_000, goal=475.0, last5_goal=450.0),
+    "Acrobot-v1": dict(base=ZOO_EXPLORATION, candidates=ACROBOT, seeds=10, steps=100_000,
+                       eval_period=10_000, goal=-80.0, last5_goal=None),
+}
 
 
-def judge(metrics: list[dict]) -> dict:
+def judge(metrics: list[dict], goal: float, last5_goal) -> dict:
     """Per seed: the final evaluation and the mean of the last five; counts over seeds."""
     import numpy as np
 
@@ -61,48 +84,60 @@ def judge(metrics: list[dict]) -> dict:
         final.append(evals[-1])
         last5.append(float(np.mean(evals[-5:])))
     final, last5 = np.asarray(final), np.asarray(last5)
-    return dict(final_ge_475=int((final >= 475).sum()), last5_ge_450=int((last5 >= 450).sum()),
-                seeds=len(final), final_median=float(np.median(final)),
-                final_min=float(final.min()), last5_min=float(last5.min()))
+    out = dict(final_reached=int((final >= goal).sum()), seeds=len(final),
+               final_median=float(np.median(final)), final_min=float(final.min()),
+               final=[round(float(x), 1) for x in final])
+    if last5_goal is not None:
+        out.update(last5_reached=int((last5 >= last5_goal).sum()), last5_min=float(last5.min()))
+    return out
 
 
-def child(index: int, seed: int) -> None:
+def child(env: str, index: int, seed: int) -> None:
     start = time.perf_counter()
     import qlearn
 
-    changes = CANDIDATES[index]
-    result = qlearn.train(qlearn.DQNConfig(**changes), env="CartPole-v1", seeds=SEEDS,
-                          total_steps=STEPS, num_eval_episodes=20, seed=seed, out=None)
-    print(json.dumps(dict(candidate=index, changes=changes, seed=seed, **judge(result.metrics),
+    task = TASKS[env]
+    changes = task["candidates"][index]
+    result = qlearn.train(qlearn.DQNConfig(**changes), env=env, seeds=task["seeds"],
+                          total_steps=task["steps"], eval_period=task["eval_period"],
+                          num_eval_episodes=20, seed=seed, out=None)
+    print(json.dumps(dict(env=env, candidate=index, changes=changes, seed=seed,
+                          **judge(result.metrics, task["goal"], task["last5_goal"]),
                           wall_s=round(time.perf_counter() - start, 1),
                           load=round(os.getloadavg()[0], 1))), flush=True)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--env", default="CartPole-v1", choices=sorted(TASKS))
     parser.add_argument("--only", default="", help="comma-separated candidate indices")
-    parser.add_argument("--seed", type=int, default=0, help="base seed of the 20 seeds")
+    parser.add_argument("--seed", type=int, default=0, help="base seed of the task's seeds")
     parser.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child is not None:
-        return child(args.child, args.seed)
-    chosen = [int(i) for i in args.only.split(",")] if args.only else range(len(CANDIDATES))
+        return child(args.env, args.child, args.seed)
+    task = TASKS[args.env]
+    chosen = ([int(i) for i in args.only.split(",")] if args.only
+              else range(len(task["candidates"])))
     rows = []
     for index in chosen:
-        done = subprocess.run([sys.executable, __file__, "--child", str(index),
-                               "--seed", str(args.seed)],
+        done = subprocess.run([sys.executable, __file__, "--env", args.env, "--child",
+                               str(index), "--seed", str(args.seed)],
                               capture_output=True, text=True)
         if done.returncode != 0:
             print(json.dumps(dict(candidate=index, error=done.stderr.strip()[-300:])))
             continue
         rows.append(json.loads(done.stdout.strip().splitlines()[-1]))
         print(json.dumps(rows[-1]), flush=True)
-    print("\n| changes to the old defaults | final >= 475 | last 5 >= 450 | final median |")
-    print("| --- | --- | --- | --- |")
+    goal, last5 = task["goal"], task["last5_goal"]
+    print(f"\n| changes to the base | final >= {goal:g} |"
+          + (f" last 5 >= {last5:g} |" if last5 is not None else "") + " final median |")
+    print("| --- | --- |" + (" --- |" if last5 is not None else "") + " --- |")
     for row in rows:
-        changes = {k: v for k, v in row["changes"].items() if BEFORE.get(k) != v}
-        print(f"| {changes or 'none'} | {row['final_ge_475']}/{row['seeds']} | "
-              f"{row['last5_ge_450']}/{row['seeds']} | {row['final_median']:.0f} |")
+        changes = {k: v for k, v in row["changes"].items() if task["base"].get(k) != v}
+        print(f"| {changes or 'none'} | {row['final_reached']}/{row['seeds']} |"
+              + (f" {row['last5_reached']}/{row['seeds']} |" if last5 is not None else "")
+              + f" {row['final_median']:.0f} |")
 
 
 if __name__ == "__main__":

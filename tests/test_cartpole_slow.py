@@ -1,5 +1,6 @@
-"""Tier 3: CartPole-v1 ends solved with the defaults, judged on the end of the run (its
-final greedy evaluation), not its best moment."""
+"""Tier 3: CartPole-v1 ends solved with the defaults, and Acrobot-v1 learns with its
+preset, each judged on the end of the run (its final greedy evaluation), not its best
+moment."""
 
 from collections import defaultdict
 
@@ -26,3 +27,21 @@ def test_the_defaults_end_solved():
     assert result.train_config.num_eval_episodes >= 20
     ends = {seed: curve[-1][1] for seed, curve in final.items()}
     assert all(value >= SOLVED for value in ends.values()), ends
+
+
+@pytest.mark.slow
+def test_acrobot_takes_its_preset_and_ends_learnt():
+    # --env Acrobot-v1 takes the acrobot preset (100k env steps, 20 evaluation episodes;
+    # benchmarks/defaults.py --env Acrobot-v1: 8 of 10 seeds end >= -80, the RL Zoo's
+    # score, the lowest at -84). Three seeds vmapped; each FINAL evaluation must be >= -100
+    # (a random policy scores about -500, the episode cap), with a margin for the
+    # seed-to-seed spread that a 3-seed test cannot judge at -80.
+    agent, train = qlearn.api.make_configs(env="Acrobot-v1", num_seeds=3,
+                                           preset=qlearn.presets.for_env("Acrobot-v1"))
+    assert train.preset == "acrobot" and train.num_eval_episodes >= 20
+    result = qlearn.train(agent, train_config=train, out=None)
+    last = max(row["step"] for row in result.metrics)
+    ends = {row["seed"]: row["eval_return_mean"] for row in result.metrics
+            if row["step"] == last}
+    assert last == 100_000 and sorted(ends) == [0, 1, 2]
+    assert all(value >= -100 for value in ends.values()), ends

@@ -121,12 +121,25 @@ PRESETS: dict[str, dict[str, dict]] = {
                       checkpoint_period=500_000, num_eval_episodes=10,
                       repeat_action_probability=0.1),
     },
+    # Acrobot-v1 (gymnax), tuned like the RL Zoo's DQN to reach its score (-76.6 at 100k
+    # env steps; goal >= -80 at the END of the run, 20 greedy episodes, in 8 of 10 seeds):
+    # qlearn's defaults (16 envs, LayerNorm, lr decaying to 0, Double DQN, squared loss,
+    # target copy every 200 env steps) with the zoo's network (256-256) and exploration
+    # (epsilon 1 -> 0.1 over the first 12% of the run), one update per 4 env steps and
+    # lr 1e-3. Chosen by `python benchmarks/defaults.py --env Acrobot-v1` (the table is in
+    # docs/benchmarks.md).
+    "acrobot": {
+        "agent": dict(hidden_sizes=(256, 256), norm="layer_norm", learning_rate=1e-3,
+                      learning_rate_decay=True, train_period=4, epsilon_decay_steps=12_000,
+                      epsilon_end=0.1),
+        "train": dict(total_steps=100_000, eval_period=10_000, num_eval_episodes=20),
+    },
 }
 
 
 # The preset ``qlearn train --env ID`` takes when no preset is named (``for_env``);
 # CartPole-v1's is the defaults themselves.
-ENV_PRESETS: dict[str, str] = {}
+ENV_PRESETS: dict[str, str] = {"Acrobot-v1": "acrobot"}
 
 
 def for_env(env_id: str) -> str:
