@@ -32,8 +32,8 @@ def test_the_defaults_end_solved():
 @pytest.mark.slow
 def test_acrobot_takes_its_preset_and_ends_learnt():
     # --env Acrobot-v1 takes the acrobot preset (100k env steps, 20 evaluation episodes;
-    # benchmarks/defaults.py --env Acrobot-v1: 8 of 10 seeds end >= -80, the RL Zoo's
-    # score, the lowest at -84). Three seeds vmapped; each FINAL evaluation must be >= -100
+    # benchmarks/defaults.py --env Acrobot-v1: 13 of 20 seeds end >= -80, the RL Zoo's
+    # score, the lowest at -87). Three seeds vmapped; each FINAL evaluation must be >= -100
     # (a random policy scores about -500, the episode cap), with a margin for the
     # seed-to-seed spread that a 3-seed test cannot judge at -80.
     agent, train = qlearn.api.make_configs(env="Acrobot-v1", num_seeds=3,

@@ -121,8 +121,9 @@ PRESETS: dict[str, dict[str, dict]] = {
                       checkpoint_period=500_000, num_eval_episodes=10,
                       repeat_action_probability=0.1),
     },
-    # Acrobot-v1 (gymnax), tuned like the RL Zoo's DQN to reach its score (-76.6 at 100k
-    # env steps; goal >= -80 at the END of the run, 20 greedy episodes, in 8 of 10 seeds):
+    # Acrobot-v1 (gymnax), tuned towards the RL Zoo's DQN score (-76.6 at 100k env steps;
+    # goal >= -80 at the END of the run, 20 greedy episodes, in 8 of 10 seeds: met on one
+    # set of 10 seeds, 5 of 10 on a second; every seed ends in [-87, -72]):
     # qlearn's defaults (16 envs, LayerNorm, lr decaying to 0, Double DQN, squared loss,
     # target copy every 200 env steps) with the zoo's network (256-256) and exploration
     # (epsilon 1 -> 0.1 over the first 12% of the run), one update per 4 env steps and

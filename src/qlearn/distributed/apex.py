@@ -76,8 +76,8 @@ from qlearn.distributed.apex_workers import (Actor, ReplayShard, actor_epsilons,
                                              choose_sources, jax_cache_options,
                                              minimal_replay, pick_sources, ray_module,
                                              take_sources)
-from qlearn.replay import prioritized
 from qlearn.loops import host, interfaces, skeleton
+from qlearn.replay import prioritized
 
 # Seconds without any accepted window after which the driver gives up.
 STALL_TIMEOUT_S = 300.0
