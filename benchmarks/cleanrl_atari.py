@@ -29,6 +29,7 @@ import json
 import math
 import os
 import re
+import statistics
 import subprocess
 import sys
 import time
@@ -133,10 +134,11 @@ def main() -> None:
             if "learning_steps_per_s" in row:
                 rates[library].append(row["learning_steps_per_s"])
     if rates["qlearn"] and rates["cleanrl"]:
-        q, c = sorted(rates["qlearn"]), sorted(rates["cleanrl"])
+        q, c = rates["qlearn"], rates["cleanrl"]
         emit({"benchmark": "summary", "qlearn_learning_steps_per_s": q,
               "cleanrl_learning_steps_per_s": c,
-              "ratio_qlearn_over_cleanrl_median": round(q[len(q) // 2] / c[len(c) // 2], 3)})
+              "ratio_qlearn_over_cleanrl_median": round(statistics.median(q)
+                                                        / statistics.median(c), 3)})
 
 
 if __name__ == "__main__":
