@@ -115,6 +115,32 @@ def child_solve(algo: str, seed: int, launch: float) -> None:
     print(json.dumps(out))
 
 
+def greedy_returns(network, variables, env, env_params, key, episodes: int):
+    """Undiscounted returns [episodes] of greedy episodes of a purejaxql QNetwork (Flax,
+    ``train=False``) on a gymnax 1.x env, each to its end or the env's step limit. Runs
+    under the peer venv (benchmarks/pqn_minatar.py uses it too)."""
+    import jax
+    import jax.numpy as jnp
+
+    def episode(key):
+        key, reset_key = jax.random.split(key)
+        obs, state = env.reset(reset_key, env_params)
+
+        def step(carry, _):
+            obs, state, key, total, alive = carry
+            key, step_key = jax.random.split(key)
+            action = jnp.argmax(network.apply(variables, obs[None], train=False)[0])
+            obs, state, reward, terminated, truncated, _ = env.step(step_key, state, action,
+                                                                    env_params)
+            return (obs, state, key, total + reward * alive,
+                    alive & ~(terminated | truncated)), None
+
+        carry = (obs, state, key, jnp.float32(0.0), jnp.bool_(True))
+        return jax.lax.scan(step, carry, None, env_params.max_steps_in_episode)[0][3]
+
+    return jax.vmap(episode)(jax.random.split(key, episodes))
+
+
 def child_peer_eval(peer_dir: str, models: str, episodes: int) -> None:
     """Runs under the peer venv: greedy returns of purejaxql's saved parameters."""
     sys.path.insert(0, peer_dir)
@@ -136,31 +162,9 @@ def child_peer_eval(peer_dir: str, models: str, episodes: int) -> None:
                        norm_input=config.get("NORM_INPUT", False))
     init = network.init(jax.random.PRNGKey(0),
                         jnp.zeros((1, *env.observation_space(env_params).shape)), train=False)
-    max_steps = env_params.max_steps_in_episode
-
-    @jax.jit
-    def returns(params, key):
-        variables = {"params": params, "batch_stats": init["batch_stats"]}
-
-        def episode(key):
-            key, reset_key = jax.random.split(key)
-            obs, state = env.reset(reset_key, env_params)
-
-            def step(carry, _):
-                obs, state, key, total, alive = carry
-                key, step_key = jax.random.split(key)
-                action = jnp.argmax(network.apply(variables, obs[None], train=False)[0])
-                obs, state, reward, terminated, truncated, _ = env.step(
-                    step_key, state, action, env_params)
-                total = total + reward * alive
-                alive = alive & ~(terminated | truncated)
-                return (obs, state, key, total, alive), None
-
-            carry = (obs, state, key, jnp.float32(0.0), jnp.bool_(True))
-            (_, _, _, total, _), _ = jax.lax.scan(step, carry, None, max_steps)
-            return total
-
-        return jax.vmap(episode)(jax.random.split(key, episodes))
+    returns = jax.jit(lambda params, key: greedy_returns(
+        network, {"params": params, "batch_stats": init["batch_stats"]}, env, env_params,
+        key, episodes))
 
     out = []
     for i, path in enumerate(files):

@@ -37,7 +37,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from pqn import SHIM, _last_json, emit  # noqa: E402
+from pqn import SHIM, _last_json, emit, greedy_returns  # noqa: E402
 
 NUM_ENVS, ROLLOUT = 128, 32
 EPISODES = 32
@@ -80,23 +80,8 @@ def child_peer_eval(peer_dir: str, models: str, game: str) -> None:
                         jnp.zeros((1, *env.observation_space(env_params).shape)), train=False)
     variables = {"params": load_params(path), "batch_stats": init["batch_stats"]}
 
-    def episode(key):
-        key, reset_key = jax.random.split(key)
-        obs, state = env.reset(reset_key, env_params)
-
-        def step(carry, _):
-            obs, state, key, total, alive = carry
-            key, step_key = jax.random.split(key)
-            action = jnp.argmax(network.apply(variables, obs[None], train=False)[0])
-            obs, state, reward, terminated, truncated, _ = env.step(step_key, state, action,
-                                                                    env_params)
-            return (obs, state, key, total + reward * alive,
-                    alive & ~(terminated | truncated)), None
-
-        carry = (obs, state, key, jnp.float32(0.0), jnp.bool_(True))
-        return jax.lax.scan(step, carry, None, env_params.max_steps_in_episode)[0][3]
-
-    returns = jax.jit(jax.vmap(episode))(jax.random.split(jax.random.PRNGKey(10_000), EPISODES))
+    returns = jax.jit(lambda key: greedy_returns(network, variables, env, env_params, key,
+                                                 EPISODES))(jax.random.PRNGKey(10_000))
     print(json.dumps({"final_return": float(returns.mean())}))
 
 
