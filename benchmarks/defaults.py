@@ -8,7 +8,7 @@ fresh process each), 20 greedy evaluation episodes every ``eval_period`` steps. 
 candidate is judged on the END of the run, as issue 15 asks: how many seeds' final
 evaluation reaches the goal (CartPole: >= 475 in 19 of 20 seeds, and the last five
 evaluations averaging >= 450 in 18 of 20; Acrobot-v1: >= -80, the RL Zoo's score, in 8
-of 10 seeds).
+of 10 seeds; MountainCar-v0: >= -110 in 8 of 10).
 
     python benchmarks/defaults.py                        # CartPole, every candidate
     python benchmarks/defaults.py --only 0,5             # some of them (indices)
@@ -65,11 +65,27 @@ ACROBOT = [
     dict(ZOO_EXPLORATION, train_period=4, n_step=3),
     dict(ZOO_EXPLORATION, train_period=4, loss="huber", epsilon_end=0.01),
 ]
+# MountainCar-v0: qlearn's defaults with the zoo's gamma (0.98) and exploration (epsilon
+# 1 -> 0.07 over the first 20% of the 120k steps); no candidate reached 8 of 10 yet.
+ZOO_MOUNTAINCAR = dict(gamma=0.98, epsilon_decay_steps=24_000, epsilon_end=0.07)
+MOUNTAINCAR = [
+    dict(ZOO_MOUNTAINCAR),
+    dict(ZOO_MOUNTAINCAR, train_period=4),
+    dict(ZOO_MOUNTAINCAR, train_period=8, hidden_sizes=(256, 256)),
+    dict(ZOO_MOUNTAINCAR, train_period=4, buffer_size=10_000, target_update_period=600,
+         learning_rate=4e-3),
+    dict(ZOO_MOUNTAINCAR, gamma=0.99, train_period=4, n_step=3),
+    dict(ZOO_MOUNTAINCAR, train_period=4, n_step=3),
+    dict(ZOO_MOUNTAINCAR, train_period=4, n_step=5),
+    dict(ZOO_MOUNTAINCAR, train_period=4, n_step=3, epsilon_decay_steps=48_000),
+]
 TASKS = {
     "CartPole-v1": dict(base=BEFORE, candidates=CARTPOLE, seeds=20, steps=100_000,
                         eval_period=2_000, goal=475.0, last5_goal=450.0),
     "Acrobot-v1": dict(base=ZOO_EXPLORATION, candidates=ACROBOT, seeds=10, steps=100_000,
                        eval_period=10_000, goal=-80.0, last5_goal=None),
+    "MountainCar-v0": dict(base=ZOO_MOUNTAINCAR, candidates=MOUNTAINCAR, seeds=10,
+                           steps=120_000, eval_period=10_000, goal=-110.0, last5_goal=None),
 }
 
 
