@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from qlearn.agents import dqn
-from qlearn.distributed import apex_workers
+from qlearn.distributed import apex_sampling, apex_workers
 from qlearn.loops import host_replay
 from qlearn.replay import prioritized
 from test_apex_shard import NUM_ENVS, FakeActor
@@ -136,11 +136,9 @@ def test_learner_weights_use_the_probability_over_all_shards():
     # Two shards with priority totals 6 and 2 (sum 8), 10 transitions in all; a batch
     # holds windows of priorities 4, 1, 2: P = 1/2, 1/8, 1/4, so with beta = 1
     # w = 1/(10 P) over the largest = [1/5, 4/5, 2/5] / (4/5) = [1/4, 1, 1/2].
-    from qlearn.distributed import apex
-
-    weights = apex.global_importance_weights(
+    weights = apex_sampling.global_importance_weights(
         np.array([[4.0, 1.0, 2.0]]), np.array([6.0, 2.0]), np.array([4.0, 6.0]), 1.0)
     np.testing.assert_allclose(np.asarray(weights), [[0.25, 1.0, 0.5]], rtol=1e-6)
-    half = apex.global_importance_weights(
+    half = apex_sampling.global_importance_weights(
         np.array([[4.0, 1.0, 2.0]]), np.array([6.0, 2.0]), np.array([4.0, 6.0]), 0.5)
     np.testing.assert_allclose(np.asarray(half), [[0.5, 1.0, 0.5 ** 0.5]], rtol=1e-6)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from qlearn.agents import dqn
-from qlearn.distributed import apex_workers
+from qlearn.distributed import apex_sampling, apex_workers
 
 NUM_ENVS = 2
 
@@ -131,12 +131,12 @@ def test_batch_slots_pick_sources_in_proportion_to_their_size():
 
     # [S=2 sources, M=2 batches, B=4000 slots]: source s holds the value s.
     stacked = np.stack([np.zeros((2, 4000)), np.ones((2, 4000))])
-    only_second = apex_workers.choose_sources(stacked, np.array([0.0, 5.0], np.float32), jax.random.PRNGKey(0))
+    only_second = apex_sampling.choose_sources(stacked, np.array([0.0, 5.0], np.float32), jax.random.PRNGKey(0))
     assert np.all(np.asarray(only_second) == 1)
-    mixed = np.asarray(apex_workers.choose_sources(stacked, np.array([1.0, 3.0], np.float32),
+    mixed = np.asarray(apex_sampling.choose_sources(stacked, np.array([1.0, 3.0], np.float32),
                                     jax.random.PRNGKey(1)))
     assert mixed.shape == (2, 4000) and abs(mixed.mean() - 0.75) < 0.02
-    single = apex_workers.choose_sources(stacked[:1], np.array([7.0], np.float32), jax.random.PRNGKey(2))
+    single = apex_sampling.choose_sources(stacked[:1], np.array([7.0], np.float32), jax.random.PRNGKey(2))
     assert np.asarray(single).shape == (2, 4000)
 
 

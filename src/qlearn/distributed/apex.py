@@ -72,12 +72,11 @@ import numpy as np
 from qlearn.distributed import ray_runtime
 from qlearn.distributed.apex_config import ApexConfig, sub_buffer_capacity
 from qlearn.distributed.apex_checkpoint import ApexCheckpoints, ApexState
+from qlearn.distributed.apex_sampling import (choose_sources, global_importance_weights,
+                                              pick_sources, take_sources)
 from qlearn.distributed.apex_workers import (Actor, ReplayShard, actor_epsilons,
-                                             choose_sources, jax_cache_options,
-                                             minimal_replay, pick_sources, ray_module,
-                                             take_sources)
+                                             jax_cache_options, minimal_replay, ray_module)
 from qlearn.loops import host, interfaces, skeleton
-from qlearn.replay import prioritized
 
 # Seconds without any accepted window after which the driver gives up.
 STALL_TIMEOUT_S = 300.0
@@ -408,15 +407,6 @@ class ApexTrainer(ApexCheckpoints, interfaces.Trainer):
             if self._ray_started:
                 ray_runtime.shutdown()
                 self._ray_started = False
-
-
-def global_importance_weights(priority, totals, sizes, beta):
-    """Importance weights [M, B] of windows drawn from several shards by priority: a
-    window's probability is its ``priority`` over the sum of the shards' ``totals``, N is
-    the sum of their ``sizes``; (N P)^-beta over each batch's maximum."""
-    probabilities = priority / jnp.maximum(jnp.sum(totals), jnp.finfo(jnp.float32).tiny)
-    return jax.vmap(prioritized.importance_weights, in_axes=(0, None, None))(
-        probabilities, jnp.maximum(jnp.sum(sizes), 1.0), beta)
 
 
 def make_trainer(agent_config, train_config, apex: ApexConfig, env=None) -> ApexTrainer:

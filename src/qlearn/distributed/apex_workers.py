@@ -37,6 +37,7 @@ from flax import serialization
 from qlearn.agents.registry import traced_hyperparams
 from qlearn.distributed import ray_runtime
 from qlearn.distributed.apex_config import ApexConfig
+from qlearn.distributed.apex_sampling import choose_sources, ring
 from qlearn.loops import host
 from qlearn.loops.host_replay import UniformReplay, completed_windows, cut_newest_rows
 from qlearn.replay import prioritized
@@ -293,33 +294,6 @@ class ReplayShard:
     def storage(self, actor_id: int):
         """The actor's buffer as numpy (tests)."""
         return jax.device_get(self.buffers[actor_id])
-
-
-def ring(buffer):
-    """The ring buffer of a shard's buffer (a prioritised one's ``replay``)."""
-    return buffer.replay if prioritized.is_prioritized(buffer) else buffer
-
-
-def pick_sources(weights, key, shape):
-    """For each slot of ``shape`` a source s drawn with probability weights[s] / sum."""
-    if weights.shape[0] == 1:
-        return jnp.zeros(shape, jnp.int32)
-    logits = jnp.where(weights > 0, jnp.log(jnp.where(weights > 0, weights, 1.0)), -jnp.inf)
-    return jax.random.categorical(key, logits, shape=shape).astype(jnp.int32)
-
-
-def take_sources(stacked, source):
-    """[S, M, B, ...] -> [M, B, ...]: slot (m, b) from source ``source[m, b]``."""
-    m, b = source.shape
-    rows, cols = jnp.arange(m)[:, None], jnp.arange(b)[None, :]
-    return jax.tree_util.tree_map(lambda x: x[source, rows, cols], stacked)
-
-
-def choose_sources(stacked, weights, key):
-    """Per slot of [S, M, B, ...] pick source s with probability weights[s] / sum (the
-    sources' sizes, or priority totals); -> [M, B, ...]."""
-    leaf = jax.tree_util.tree_leaves(stacked)[0]
-    return take_sources(stacked, pick_sources(weights, key, leaf.shape[1:3]))
 
 
 class Actor:
