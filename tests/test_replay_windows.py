@@ -25,14 +25,20 @@ def _fake_episodes(num_envs, steps, lengths):
     return batches
 
 
+def _filled(batches, capacity):
+    """A uniform buffer of ``capacity`` slots with ``batches`` added in order."""
+    buf = uniform.init(jax.tree_util.tree_map(lambda x: x[0], batches[0]), capacity)
+    for batch in batches:
+        buf = uniform.add(buf, batch)
+    return buf
+
+
 @pytest.mark.parametrize("capacity", [11, 12, 40])
 @pytest.mark.edge
 def test_windows_follow_one_env_and_never_mix_two_episodes(capacity):
     num_envs, length = 3, 4
     batches = _fake_episodes(num_envs, steps=9, lengths=[3, 5, 100])
-    buf = uniform.init(jax.tree_util.tree_map(lambda x: x[0], batches[0]), capacity)
-    for batch in batches:  # 27 transitions: capacities 11 and 12 wrap around
-        buf = uniform.add(buf, batch)
+    buf = _filled(batches, capacity)  # 27 transitions: capacities 11 and 12 wrap around
     window = uniform.sample_windows(buf, jax.random.PRNGKey(0), 500, length, num_envs)
     obs = np.asarray(window.transitions.obs)  # [batch, length, 3]
     continues = np.asarray(window.continues)
@@ -56,9 +62,7 @@ def test_windows_follow_one_env_and_never_mix_two_episodes(capacity):
 @pytest.mark.edge
 def test_windows_while_the_buffer_is_short_are_cut_at_the_data_end():
     batches = _fake_episodes(2, steps=2, lengths=[100, 100])
-    buf = uniform.init(jax.tree_util.tree_map(lambda x: x[0], batches[0]), 50)
-    for batch in batches:
-        buf = uniform.add(buf, batch)
+    buf = _filled(batches, 50)
     window = uniform.sample_windows(buf, jax.random.PRNGKey(1), 200, 3, 2)
     times = np.asarray(window.transitions.obs[:, 0, 2])
     continues = np.asarray(window.continues)
@@ -70,9 +74,7 @@ def test_windows_while_the_buffer_is_short_are_cut_at_the_data_end():
 @pytest.mark.edge
 def test_window_of_length_one_samples_every_filled_slot():
     batches = _fake_episodes(2, steps=3, lengths=[2, 2])
-    buf = uniform.init(jax.tree_util.tree_map(lambda x: x[0], batches[0]), 10)
-    for batch in batches:
-        buf = uniform.add(buf, batch)
+    buf = _filled(batches, 10)
     window = uniform.sample_windows(buf, jax.random.PRNGKey(2), 2000, 1, 2)
     seen = {tuple(o) for o in np.asarray(window.transitions.obs[:, 0]).tolist()}
     assert len(seen) == 6

@@ -12,11 +12,6 @@ import jax.numpy as jnp
 from qlearn.replay import prioritized
 
 
-def ring(buffer):
-    """The ring buffer of a shard's buffer (a prioritised one's ``replay``)."""
-    return buffer.replay if prioritized.is_prioritized(buffer) else buffer
-
-
 def pick_sources(weights, key, shape):
     """For each slot of ``shape`` a source s drawn with probability weights[s] / sum."""
     if weights.shape[0] == 1:

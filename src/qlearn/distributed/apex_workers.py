@@ -37,9 +37,10 @@ from flax import serialization
 from qlearn.agents.registry import traced_hyperparams
 from qlearn.distributed import ray_runtime
 from qlearn.distributed.apex_config import ApexConfig
-from qlearn.distributed.apex_sampling import choose_sources, ring
+from qlearn.distributed.apex_sampling import choose_sources
 from qlearn.loops import host
-from qlearn.loops.host_replay import UniformReplay, completed_windows, cut_newest_rows
+from qlearn.loops.host_replay import (UniformReplay, completed_windows, cut_newest_rows,
+                                      ring_part)
 from qlearn.replay import prioritized
 
 
@@ -200,7 +201,7 @@ class ReplayShard:
         return out
 
     def size(self) -> int:
-        return int(sum(int(ring(b).size) for b in self.buffers.values()))
+        return int(sum(int(ring_part(b)[0].size) for b in self.buffers.values()))
 
     def priority_total(self) -> float:
         """The sum of every stored priority (0 without prioritised replay)."""

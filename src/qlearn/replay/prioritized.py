@@ -233,10 +233,8 @@ def update_unless_rewritten(buffer: PrioritizedBuffer, indices, drawn_at,
     rewritten = (since >= buffer.capacity) | (
         jnp.mod(indices - drawn_at, buffer.capacity) < since)
     keep = (indices >= 0) & ~rewritten
-    priorities = jnp.where(keep, priorities, 0.0)
-    return buffer.replace(
-        tree=tree_set(buffer.tree, jnp.where(keep, indices, -1), priorities),
-        max_priority=jnp.maximum(buffer.max_priority, jnp.max(priorities)))
+    return update_priorities(buffer, jnp.where(keep, indices, -1),
+                             jnp.where(keep, priorities, 0.0))
 
 
 def is_prioritized(buffer: Any) -> bool:
