@@ -336,7 +336,8 @@ class JaxNativeTrainer(interfaces.Trainer):
 
     # ----- the skeleton's Trainer interface (every seed at once) ----------------------
     def init_state(self, hyperparams) -> JaxNativeState:
-        init = jax.jit(jax.vmap(self.init, in_axes=(0, None)))
+        init = jax.jit(jax.vmap(self.init, in_axes=(0, None)),
+                       compiler_options=skeleton.RUN_ONCE_COMPILER_OPTIONS)
         return init(seed_keys(self.train_config), hyperparams)
 
     def run_chunk(self, state, hyperparams, plan):

@@ -30,6 +30,12 @@ OVERESTIMATION_METRICS = ("q_estimate", "true_return", "overestimation", "start_
 EVALUATION_METRICS = ("eval_return_mean", "eval_return_std", "train_episode_return",
                       "avg_max_q", "loss", *OVERESTIMATION_METRICS)
 
+# XLA options for a program that runs once per run (its init: networks, optimiser,
+# replay, held-out states): no backend optimisation. On this 2-core CPU CartPole's init
+# then compiles in 0.8 s instead of 1.9 s; the time it runs is a few milliseconds either
+# way. The chunk program, which runs for the whole run, keeps XLA's defaults.
+RUN_ONCE_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0}
+
 
 # ----- sizes and the chunk plan -----------------------------------------------------------
 # The most env steps one chunk runs before it returns to the driver (a chunk ends at the
@@ -37,6 +43,8 @@ EVALUATION_METRICS = ("eval_return_mean", "eval_return_std", "train_episode_retu
 # checkpoint and the progress bar never wait for long: a chunk that neither evaluates nor
 # checkpoints changes nothing in the state but where it stops (resume stays exact).
 MAX_CHUNK_STEPS = 20_000
+
+
 @dataclass(frozen=True)
 class IterationSizes:
     """How one iteration is sized (env steps unless said otherwise).
