@@ -2,7 +2,8 @@
 
 For each task, in one session and each run a fresh process: qlearn with its preset for
 the task (CartPole-v1: the defaults, no preset), all ``--seeds`` vmapped in one process
-(host-loop tasks, LunarLander-v3: one process per seed, the host loop trains one seed),
+(host-loop tasks, LunarLander-v3, and every task with ``--per-seed-processes``: one
+process per seed, the time to score then being one seed's),
 then SB3's DQN with the values of the RL Zoo's ``hyperparams/dqn.yml`` (``ZOO`` below),
 one process per seed (``--sb3-seeds``), run by ``--peer-python`` (a venv with
 stable-baselines3, torch and gymnasium[box2d]).
@@ -166,7 +167,7 @@ def child_qlearn(task: str, seeds: int, seed: int, eval_period: int, total_steps
     except TrainingInterrupted as stop:
         stopped = stop.step if hasattr(stop, "step") else True
     wall = process_seconds()
-    rows = [dict(seed=r["seed"] + seed if task in HOST_LOOP else r["seed"], step=r["step"],
+    rows = [dict(seed=r["seed"] + seed, step=r["step"],
                  eval_return_mean=r["eval_return_mean"], wall_s=r["wall_s"])
             for r in seen if r["eval_return_mean"] == r["eval_return_mean"]]
     per_seed = {}
@@ -365,6 +366,10 @@ def main() -> None:
     parser.add_argument("--host-seeds", type=int, default=0,
                         help="qlearn processes (one seed each) on host-loop tasks "
                              "(default: --seeds)")
+    parser.add_argument("--per-seed-processes", action="store_true",
+                        help="qlearn: one process per seed on every task (as on host-loop "
+                             "tasks), so its time to score is one seed's, not that of "
+                             "--seeds seeds vmapped in one process")
     parser.add_argument("--out-json", default="", help="also append the lines to this file")
     parser.add_argument("--summarise", default="", metavar="FILE",
                         help="only print the task lines from FILE's run lines")
@@ -399,7 +404,7 @@ def main() -> None:
     for task in tasks:
         start_load = load()
         budget = str(ZOO[task]["n_timesteps"]) if args.qlearn_steps == "zoo" else "0"
-        if task in HOST_LOOP:
+        if task in HOST_LOOP or args.per_seed_processes:
             jobs = [["--seeds", "1", "--seed", str(s)]
                     for s in range(args.host_seeds or args.seeds)]
         else:
