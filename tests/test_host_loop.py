@@ -125,6 +125,20 @@ def test_host_loop_options_are_checked():
 
 
 @pytest.mark.edge
+def test_a_missing_optional_package_is_one_line_naming_the_env(monkeypatch, capsys):
+    def make(env_id, **kwargs):  # what gymnasium raises for LunarLander without Box2D
+        raise gym.error.DependencyNotInstalled(
+            'Box2D is not installed, you can install it by run `pip install swig` followed '
+            'by `pip install "gymnasium[box2d]"`')
+
+    monkeypatch.setattr(gym, "make", make)
+    assert main(["train", "--env", "LunarLander-v3", "--total-steps", "100"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+    assert "LunarLander-v3" in err and "qlearn[box2d]" in err
+
+
+@pytest.mark.edge
 def test_cli_acrobot_on_the_host_loop_writes_a_run_folder(tmp_path, capsys):
     out = tmp_path / "acrobot"
     code = main(["train", "--env", "Acrobot-v1", "--loop", "host", "--total-steps", "512",

@@ -73,7 +73,18 @@ def env_factory(env, repeat_action_probability: float = 0.0,
     if repeat_action_probability > 0:
         raise ConfigError("repeat_action_probability", repeat_action_probability,
                           "is supported on gymnax and Atari ids only; must be 0 here")
-    return lambda: gym.make(env, render_mode=render_mode)
+    return lambda: _make(env, render_mode)
+
+
+def _make(env_id: str, render_mode: str | None) -> gym.Env:
+    """``gym.make``, with a missing optional package (Box2D, MuJoCo) as a ConfigError."""
+    try:
+        return gym.make(env_id, render_mode=render_mode)
+    except gym.error.DependencyNotInstalled as error:
+        extra = " (qlearn's extra: pip install 'qlearn[box2d]')" if "box2d" in str(
+            error).lower() else ""
+        raise ConfigError("env", env_id, f"needs a package that is not installed: "
+                          f"{str(error).splitlines()[0]}{extra}") from None
 
 
 def make_vector(factory: Callable[[], gym.Env], num_envs: int) -> VectorEnv:
