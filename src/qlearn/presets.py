@@ -135,12 +135,29 @@ PRESETS: dict[str, dict[str, dict]] = {
                       epsilon_end=0.1),
         "train": dict(total_steps=100_000, eval_period=10_000, num_eval_episodes=20),
     },
+    # LunarLander-v3 (Gymnasium, host loop; needs the box2d extra), towards the RL Zoo's
+    # DQN score (154.4 at 100k env steps on LunarLander-v2; goal >= 150 at the END, 20
+    # greedy episodes, in 8 of 10 seeds): the zoo's values (256-256, batch 128, replay
+    # 50k, target copy every 250 env steps, one gradient step per env step, epsilon
+    # 1 -> 0.1 over the first 12%, Huber loss, gradient norm 10) with qlearn's
+    # stabilisers (LayerNorm, Double DQN, lr 1e-3 decaying linearly to 0); 4 envs, so
+    # an iteration is 4 env steps and 4 gradient steps. Measured with 10 seeds on
+    # 2026-12-15 (docs/benchmarks.md).
+    "lunarlander": {
+        "agent": dict(hidden_sizes=(256, 256), norm="layer_norm", learning_rate=1e-3,
+                      learning_rate_decay=True, batch_size=128, buffer_size=50_000,
+                      learning_starts=1_000, gamma=0.99, target_update_period=250,
+                      train_period=4, num_gradient_steps=4, epsilon_decay_steps=12_000,
+                      epsilon_end=0.1, loss="huber", double_q=True, max_grad_norm=10.0),
+        "train": dict(num_envs=4, total_steps=100_000, eval_period=10_000,
+                      num_eval_episodes=20),
+    },
 }
 
 
 # The preset ``qlearn train --env ID`` takes when no preset is named (``for_env``);
 # CartPole-v1's is the defaults themselves.
-ENV_PRESETS: dict[str, str] = {"Acrobot-v1": "acrobot"}
+ENV_PRESETS: dict[str, str] = {"Acrobot-v1": "acrobot", "LunarLander-v3": "lunarlander"}
 
 
 def for_env(env_id: str) -> str:
