@@ -141,8 +141,8 @@ PRESETS: dict[str, dict[str, dict]] = {
     # 50k, target copy every 250 env steps, one gradient step per env step, epsilon
     # 1 -> 0.1 over the first 12%, Huber loss, gradient norm 10) with qlearn's
     # stabilisers (LayerNorm, Double DQN, lr 1e-3 decaying linearly to 0); 4 envs, so
-    # an iteration is 4 env steps and 4 gradient steps. Measured with 10 seeds on
-    # 2026-12-15 (docs/benchmarks.md).
+    # an iteration is 4 env steps and 4 gradient steps. 10 seeds (2026-12-15,
+    # docs/benchmarks.md): 7 end >= 150, the others at 149.1, 124.9 and 104.9; IQM 198.7.
     "lunarlander": {
         "agent": dict(hidden_sizes=(256, 256), norm="layer_norm", learning_rate=1e-3,
                       learning_rate_decay=True, batch_size=128, buffer_size=50_000,
