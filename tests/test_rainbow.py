@@ -15,8 +15,8 @@ from qlearn.cli.flags import flag
 from qlearn.core import distributional
 from qlearn.errors import ConfigError
 from qlearn.networks.catalog import make_network
-from qlearn.networks.heads import NoisyDense, scale_noise_init
-from qlearn.replay import prioritized, uniform
+from qlearn.networks.heads import NoisyDense
+from qlearn.replay import uniform
 from conftest import assert_resume_is_exact
 
 NETWORK_INPUTS = {"mlp": (3, 4), "minatar_cnn": (3, 10, 10, 4), "nature_cnn": (3, 4, 36, 36)}

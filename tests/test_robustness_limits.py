@@ -11,7 +11,6 @@ import sys
 import time
 import warnings
 
-import jax
 import numpy as np
 import pytest
 
@@ -102,8 +101,8 @@ def test_a_warning_is_one_line_on_the_command_line(run_cli, tmp_path):
     code, _, err = run_cli(["train", *flags, "--out", tmp_path / "run"])
     assert code == 0, err
     lines = err.strip().splitlines()
-    assert lines == [f"qlearn: warning: learning_starts=800 >= total_steps=800: the run ends "
-                     f"before its first gradient step"]
+    assert lines == ["qlearn: warning: learning_starts=800 >= total_steps=800: the run ends "
+                     "before its first gradient step"]
 
 
 # ----- 6. NumPy integers -------------------------------------------------------------------
