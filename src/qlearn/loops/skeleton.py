@@ -32,8 +32,9 @@ EVALUATION_METRICS = ("eval_return_mean", "eval_return_std", "train_episode_retu
 
 # XLA options for a program that runs once per run (its init: networks, optimiser,
 # replay, held-out states): no backend optimisation. On this 2-core CPU CartPole's init
-# then compiles in 0.8 s instead of 1.9 s; the time it runs is a few milliseconds either
-# way. The chunk program, which runs for the whole run, keeps XLA's defaults.
+# then compiles in 0.8 s instead of 1.9 s, and its first call (trace, compile, run) takes
+# 1.2 s instead of 2.0 s (Breakout-MinAtar's: 1.5 s instead of 2.8 s). The chunk
+# program, which runs for the whole run, keeps XLA's defaults.
 RUN_ONCE_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0}
 
 
