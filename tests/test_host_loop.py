@@ -133,9 +133,13 @@ def test_a_missing_optional_package_is_one_line_naming_the_env(monkeypatch, caps
 
     monkeypatch.setattr(gym, "make", make)
     assert main(["train", "--env", "LunarLander-v3", "--total-steps", "100"]) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "Traceback" not in err
-    assert "LunarLander-v3" in err and "qlearn[box2d]" in err
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert "Traceback" not in "".join(lines)
+    # the preset note (LunarLander-v3 takes the lunarlander preset), then the error line
+    assert lines[:-1] == ["qlearn: --env LunarLander-v3 takes preset 'lunarlander' (flags "
+                          "override its values; --preset none for the plain defaults)"]
+    assert lines[-1].startswith("qlearn: error: --env='LunarLander-v3': needs a package")
+    assert "qlearn[box2d]" in lines[-1]
 
 
 @pytest.mark.edge

@@ -1,5 +1,5 @@
 """PQN: hand-computed Q(lambda) targets over a rollout, the rollout's episode ends, the
-minibatch epochs, validation, probes with known Q, CartPole, exact resume."""
+minibatch epochs, validation, probes with known Q, CartPole, exact resume, compare."""
 
 import dataclasses
 
@@ -150,6 +150,31 @@ def test_vmapped_seeds_differ_and_resume_is_exact(tmp_path):
                                    num_heldout_states=8)
     kernels = np.asarray(whole.params["params"]["Dense_0"]["kernel"])
     assert not np.allclose(kernels[0], kernels[1])
+
+
+@pytest.mark.edge
+def test_cli_compare_takes_algo_pqn_and_its_flags(tmp_path, capsys):
+    import json
+
+    from qlearn.cli import main
+
+    out = tmp_path / "cmp"
+    code = main(["compare", "--algo", "pqn", "--td-lambda", "0.3,0.9", "--hidden-sizes", "16",
+                 "--rollout-steps", "8", "--num-minibatches", "2", "--num-envs", "8",
+                 "--total-steps", "256", "--eval-period", "256", "--num-eval-episodes", "1",
+                 "--num-heldout-states", "8", "--seeds", "2", "--out", str(out),
+                 "--no-progress"])
+    assert code == 0, capsys.readouterr().err
+    for name, lam in (("td_lambda-0.3", 0.3), ("td_lambda-0.9", 0.9)):
+        config = json.loads((out / "runs" / name / "config.json").read_text())
+        assert config["algo"] == "pqn" and config["agent"]["td_lambda"] == lam
+        assert config["agent"]["rollout_steps"] == 8
+    assert (out / "table.md").read_text().count("td_lambda=") == 2
+    # without --algo pqn, a PQN-only flag is refused in one line
+    with pytest.raises(SystemExit) as stop:
+        main(["compare", "--rollout-steps", "8,16"])
+    assert stop.value.code == 2
+    assert "unrecognized arguments: --rollout-steps" in capsys.readouterr().err
 
 
 @pytest.mark.unit

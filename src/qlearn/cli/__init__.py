@@ -81,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
 
         handlers = {**commands.HANDLERS, **tabular.HANDLERS}
         try:
-            algo = commands.algo_in(argv) if argv[:1] == ["train"] else "dqn"
+            algo = commands.algo_in(argv) if argv[:1] in (["train"], ["compare"]) else "dqn"
         except ConfigError as error:
             print(error_line(error), file=sys.stderr)
             return 2

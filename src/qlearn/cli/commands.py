@@ -25,8 +25,8 @@ _NOT_COMPARED = ("env", "num_seeds", "diagnose_overestimation", "preset")
 
 
 def algo_in(argv: list[str]) -> str:
-    """The value of ``--algo`` on a train command line (default dqn); it decides which
-    agent's fields are flags."""
+    """The value of ``--algo`` on a train or compare command line (default dqn); it
+    decides which agent's fields are flags."""
     from qlearn.agents.configs import config_class
 
     algo = "dqn"
@@ -42,7 +42,7 @@ def algo_in(argv: list[str]) -> str:
 def add_parsers(sub, algo: str = "dqn") -> None:
     """Add the deep-RL commands to the subparsers ``sub``; ``train`` takes the flags of
     ``algo``'s config."""
-    from qlearn.agents.configs import ALGOS, DQNConfig
+    from qlearn.agents.configs import ALGOS
     from qlearn.distributed.apex_config import ApexConfig
     from qlearn.loops.train_config import TrainConfig
 
@@ -82,9 +82,14 @@ def add_parsers(sub, algo: str = "dqn") -> None:
     compare = sub.add_parser(
         "compare", help="a grid of configurations x seeds, with a table and figures",
         description="Every config flag takes comma-separated alternatives; the grid is "
-                    "their product. Example: qlearn compare --double-q false,true --seeds 10")
+                    "their product. Example: qlearn compare --double-q false,true --seeds 10. "
+                    f"The flags below are those of --algo {algo}; see qlearn compare --algo "
+                    "NAME --help for another.")
+    compare.add_argument("--algo", choices=tuple(ALGOS), default=None,
+                         help="the agent every configuration trains, as for train "
+                              "(default: dqn)")
     add_config_flags(compare, TrainConfig, skip=_NOT_COMPARED, as_lists=True)
-    add_config_flags(compare, DQNConfig, as_lists=True)
+    add_config_flags(compare, ALGOS[algo], as_lists=True)
     compare.add_argument("--env", default="CartPole-v1")
     compare.add_argument("--seeds", dest="num_seeds", type=int, default=5)
     compare.add_argument("--out", type=parse_path, default=None,
@@ -250,12 +255,13 @@ def _report(result, out: Path) -> int:
 
 
 def _cmd_compare(args) -> int:
-    from qlearn.agents.configs import DQNConfig
+    from qlearn.agents.configs import config_class
     from qlearn.loops.train_config import TrainConfig
 
-    grid = {**given(args, DQNConfig), **given(args, TrainConfig, skip=_NOT_COMPARED)}
+    agent = config_class(args.algo or "dqn")
+    grid = {**given(args, agent), **given(args, TrainConfig, skip=_NOT_COMPARED)}
     out = args.out or Path("runs") / f"compare-{time.strftime('%Y%m%d-%H%M%S')}"
-    return _run_compare(grid, DQNConfig(), args.env, args.num_seeds, out,
+    return _run_compare(grid, agent(), args.env, args.num_seeds, out,
                         not args.no_progress, {})
 
 

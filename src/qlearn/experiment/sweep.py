@@ -3,7 +3,7 @@
 A spec (YAML or JSON) names a base configuration, a search space and how to search it::
 
     env: CartPole-v1          # the environment of every trial
-    algo: dqn                 # dqn (default) or qt_opt
+    algo: dqn                 # dqn (default), pqn or qt_opt
     seeds: 2                  # seeds per trial, vmapped in one program
     search: grid              # grid (the cartesian product) or random
     num_trials: 8             # random search only: how many configurations to draw
