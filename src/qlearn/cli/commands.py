@@ -40,8 +40,8 @@ def algo_in(argv: list[str]) -> str:
 
 
 def add_parsers(sub, algo: str = "dqn") -> None:
-    """Add the deep-RL commands to the subparsers ``sub``; ``train`` takes the flags of
-    ``algo``'s config."""
+    """Add the deep-RL commands to the subparsers ``sub``; ``train`` and ``compare`` take
+    the flags of ``algo``'s config."""
     from qlearn.agents.configs import ALGOS
     from qlearn.distributed.apex_config import ApexConfig
     from qlearn.loops.train_config import TrainConfig
