@@ -364,8 +364,9 @@ def main() -> None:
                              "after its current chunk); 0: none. Such runs say "
                              "stopped_by_time_limit")
     parser.add_argument("--host-seeds", type=int, default=0,
-                        help="qlearn processes (one seed each) on host-loop tasks "
-                             "(default: --seeds)")
+                        help="qlearn processes (one seed each) where qlearn runs one "
+                             "seed per process: host-loop tasks, and every task with "
+                             "--per-seed-processes (default: --seeds)")
     parser.add_argument("--per-seed-processes", action="store_true",
                         help="qlearn: one process per seed on every task (as on host-loop "
                              "tasks), so its time to score is one seed's, not that of "
