@@ -140,6 +140,21 @@ def test_sample_action_returns_the_probability_of_the_action_taken():
     np.testing.assert_allclose(freq, probs, atol=0.015)
 
 
+@pytest.mark.parametrize("probs", [[0.1, 0.7, 0.2], [0.0, 1.0, 0.0], [0.5, 0.5], [0.25] * 4])
+def test_sample_action_draws_what_jax_random_choice_draws_without_a_loop(probs):
+    # The same inverse-CDF draw as jax.random.choice (so runs keep their bits), with the
+    # search compiled as one comparison rather than searchsorted's loop.
+    import qlearn.core.seeding  # noqa: F401  (straight-line threefry, so no loop is left)
+
+    probs = jnp.array(probs)
+    keys = jax.random.split(jax.random.PRNGKey(1), 5_000)
+    ours, _ = jax.vmap(exploration.sample_action, in_axes=(0, None))(keys, probs)
+    theirs = jax.vmap(lambda k: jax.random.choice(k, probs.shape[-1], p=probs))(keys)
+    np.testing.assert_array_equal(ours, theirs)
+    hlo = jax.jit(exploration.sample_action).lower(keys[0], probs).compile().as_text()
+    assert " while(" not in hlo
+
+
 def test_schedules_by_hand():
     lin = schedules.linear(1.0, 0.1, 100)
     assert float(lin(0)) == pytest.approx(1.0)
@@ -157,3 +172,19 @@ def test_schedule_values_can_be_traced():
     f = jax.jit(lambda start, step: schedules.linear(start, 0.0, 10)(step))
     assert float(f(jnp.float32(2.0), 5)) == pytest.approx(1.0)
     assert float(f(jnp.float32(4.0), 5)) == pytest.approx(2.0)
+
+
+def test_threefry_compiles_straight_line_on_cpu_with_the_same_bits():
+    # qlearn.core.seeding registers JAX's straight-line threefry lowering for the CPU:
+    # no while loop per random draw, and the Random123 known-answer vector unchanged.
+    from jax.extend.random import threefry_2x32
+
+    from qlearn.core import seeding
+
+    assert seeding.STRAIGHT_LINE_THREEFRY, "JAX's threefry lowering rule has moved"
+    hlo = jax.jit(lambda k: jax.random.uniform(k, (5,))).lower(
+        jax.random.PRNGKey(3)).compile().as_text()
+    assert " while(" not in hlo
+    bits = jax.jit(threefry_2x32)(np.uint32([0x13198A2E, 0x03707344]),
+                                  np.uint32([0x243F6A88, 0x85A308D3]))
+    assert [int(b) for b in bits] == [0xC4923A9C, 0x483DF7A0]

@@ -95,14 +95,21 @@ def policy_probs(kind: str, q, parameter):
 def sample_action(key, probs):
     """Draw a ~ probs and return (a, probs[a]).
 
+    The draw ``jax.random.choice(key, |A|, p=probs)`` makes (the first action whose
+    cumulative probability reaches total * (1 - u), u ~ U[0, 1)), with the search done as
+    one comparison over the actions: jnp.searchsorted's default method is a loop, which
+    XLA's CPU runtime runs as a nested loop in every acting step.
+
     Args:
       key: PRNG key.
       probs: [num_actions] distribution.
     Returns:
       (int32 action, probability of that action).
     """
-    action = jax.random.choice(key, probs.shape[-1], p=probs)
-    return action.astype(jnp.int32), probs[action]
+    cumulative = jnp.cumsum(probs)
+    point = cumulative[-1] * (1.0 - jax.random.uniform(key, (), cumulative.dtype))
+    action = jnp.searchsorted(cumulative, point, method="compare_all").astype(jnp.int32)
+    return action, probs[action]
 
 
 def gaussian_or_uniform_action(key, greedy_action, low, high, noise_std, epsilon):
