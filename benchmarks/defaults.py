@@ -66,7 +66,8 @@ ACROBOT = [
     dict(ZOO_EXPLORATION, train_period=4, loss="huber", epsilon_end=0.01),
 ]
 # MountainCar-v0: qlearn's defaults with the zoo's gamma (0.98) and exploration (epsilon
-# 1 -> 0.07 over the first 20% of the 120k steps); no candidate reached 8 of 10 yet.
+# 1 -> 0.07 over the first 20% of the 120k steps); no candidate reached 8 of 10 on every
+# seed set yet (the table in docs/benchmarks.md).
 ZOO_MOUNTAINCAR = dict(gamma=0.98, epsilon_decay_steps=24_000, epsilon_end=0.07)
 MOUNTAINCAR = [
     dict(ZOO_MOUNTAINCAR),
@@ -78,6 +79,13 @@ MOUNTAINCAR = [
     dict(ZOO_MOUNTAINCAR, train_period=4, n_step=3),
     dict(ZOO_MOUNTAINCAR, train_period=4, n_step=5),
     dict(ZOO_MOUNTAINCAR, train_period=4, n_step=3, epsilon_decay_steps=48_000),
+    dict(ZOO_MOUNTAINCAR, train_period=4, n_step=5, epsilon_start=0.5),
+    dict(ZOO_MOUNTAINCAR, train_period=4, n_step=3, epsilon_start=0.5),
+    dict(ZOO_MOUNTAINCAR, train_period=4, n_step=5, epsilon_start=0.3),  # the preset
+    dict(ZOO_MOUNTAINCAR, train_period=4, n_step=5, epsilon_start=0.2),
+    dict(ZOO_MOUNTAINCAR, train_period=4, n_step=5, epsilon_start=0.3,
+         prioritized_replay=True),
+    dict(ZOO_MOUNTAINCAR, train_period=2, n_step=5, epsilon_start=0.3),
 ]
 TASKS = {
     "CartPole-v1": dict(base=BEFORE, candidates=CARTPOLE, seeds=20, steps=100_000,

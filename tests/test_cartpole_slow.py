@@ -1,6 +1,6 @@
-"""Tier 3: CartPole-v1 ends solved with the defaults, and Acrobot-v1 learns with its
-preset, each judged on the end of the run (its final greedy evaluation), not its best
-moment."""
+"""Tier 3: CartPole-v1 ends solved with the defaults, and Acrobot-v1 and MountainCar-v0
+learn with their presets, each judged on the end of the run (its final greedy
+evaluation), not its best moment."""
 
 from collections import defaultdict
 
@@ -45,3 +45,21 @@ def test_acrobot_takes_its_preset_and_ends_learnt():
             if row["step"] == last}
     assert last == 100_000 and sorted(ends) == [0, 1, 2]
     assert all(value >= -100 for value in ends.values()), ends
+
+
+@pytest.mark.slow
+def test_mountaincar_takes_its_preset_and_ends_at_the_flag():
+    # --env MountainCar-v0 takes the mountaincar preset (120k env steps, 20 evaluation
+    # episodes; benchmarks/defaults.py --env MountainCar-v0: 21 of 30 seeds end >= -110,
+    # the goal set by the RL Zoo's -100.8; a seed that never finds the flag ends at -200,
+    # the episode cap). Three seeds vmapped (about 90 s here): at least two FINAL
+    # evaluations must be >= -110 (on this machine all three are, at -100 to -103).
+    agent, train = qlearn.api.make_configs(env="MountainCar-v0", num_seeds=3,
+                                           preset=qlearn.presets.for_env("MountainCar-v0"))
+    assert train.preset == "mountaincar" and train.num_eval_episodes >= 20
+    result = qlearn.train(agent, train_config=train, out=None)
+    last = max(row["step"] for row in result.metrics)
+    ends = {row["seed"]: row["eval_return_mean"] for row in result.metrics
+            if row["step"] == last}
+    assert last == 120_000 and sorted(ends) == [0, 1, 2]
+    assert sum(value >= -110 for value in ends.values()) >= 2, ends

@@ -152,12 +152,29 @@ PRESETS: dict[str, dict[str, dict]] = {
         "train": dict(num_envs=4, total_steps=100_000, eval_period=10_000,
                       num_eval_episodes=20),
     },
+    # MountainCar-v0 (gymnax), towards the RL Zoo's DQN score (-100.8 at 120k env steps;
+    # goal >= -110 at the END, 20 greedy episodes, in 8 of 10 seeds: not met, 21 of 30
+    # seeds over three sets, docs/benchmarks.md): qlearn's defaults with the zoo's gamma
+    # 0.98 and final epsilon 0.07, 5-step returns (the -1 per step reaches back from the
+    # flag 5 steps per update), one update per 4 env steps, and exploration that starts
+    # at epsilon 0.3, not 1: the untrained network's values (about 0) are optimistic
+    # against the true ones (about -50), and mostly greedy actions follow that optimism
+    # further up the hill than a random walk goes. A seed that misses ends at -200: it
+    # never reached the flag. Chosen by `python benchmarks/defaults.py --env
+    # MountainCar-v0`.
+    "mountaincar": {
+        "agent": dict(norm="layer_norm", learning_rate_decay=True, gamma=0.98, n_step=5,
+                      train_period=4, epsilon_start=0.3, epsilon_end=0.07,
+                      epsilon_decay_steps=24_000),
+        "train": dict(total_steps=120_000, eval_period=10_000, num_eval_episodes=20),
+    },
 }
 
 
 # The preset ``qlearn train --env ID`` takes when no preset is named (``for_env``);
 # CartPole-v1's is the defaults themselves.
-ENV_PRESETS: dict[str, str] = {"Acrobot-v1": "acrobot", "LunarLander-v3": "lunarlander"}
+ENV_PRESETS: dict[str, str] = {"Acrobot-v1": "acrobot", "MountainCar-v0": "mountaincar",
+                               "LunarLander-v3": "lunarlander"}
 
 
 def for_env(env_id: str) -> str:
