@@ -153,10 +153,11 @@ PRESETS: dict[str, dict[str, dict]] = {
                       num_eval_episodes=20),
     },
     # MountainCar-v0 (gymnax), towards the RL Zoo's DQN score (-100.8 at 120k env steps;
-    # goal >= -110 at the END, 20 greedy episodes, in 8 of 10 seeds: not met, 21 of 30
-    # seeds over three sets, docs/benchmarks.md): qlearn's defaults with the zoo's gamma
-    # 0.98 and final epsilon 0.07, 5-step returns (the -1 per step reaches back from the
-    # flag 5 steps per update), one update per 4 env steps, and exploration that starts
+    # goal >= -110 at the END, 20 greedy episodes, in 8 of 10 seeds: 9, 5 and 7 of 10 on
+    # three seed sets, 8 of 10 in benchmarks/zoo.py; docs/benchmarks.md): qlearn's
+    # defaults with the zoo's gamma 0.98 and final epsilon 0.07, 5-step returns (the -1
+    # per step reaches back from the flag 5 steps per update), one update per 4 env
+    # steps, and exploration that starts
     # at epsilon 0.3, not 1: the untrained network's values (about 0) are optimistic
     # against the true ones (about -50), and mostly greedy actions follow that optimism
     # further up the hill than a random walk goes. A seed that misses ends at -200: it
