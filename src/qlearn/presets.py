@@ -157,12 +157,11 @@ PRESETS: dict[str, dict[str, dict]] = {
     # three seed sets, 8 of 10 in benchmarks/zoo.py; docs/benchmarks.md): qlearn's
     # defaults with the zoo's gamma 0.98 and final epsilon 0.07, 5-step returns (the -1
     # per step reaches back from the flag 5 steps per update), one update per 4 env
-    # steps, and exploration that starts
-    # at epsilon 0.3, not 1: the untrained network's values (about 0) are optimistic
-    # against the true ones (about -50), and mostly greedy actions follow that optimism
-    # further up the hill than a random walk goes. A seed that misses ends at -200: it
-    # never reached the flag. Chosen by `python benchmarks/defaults.py --env
-    # MountainCar-v0`.
+    # steps, and exploration that starts at epsilon 0.3, not 1 (our reading of why it
+    # helps: the untrained network's values, near 0, are optimistic against the true
+    # ones, near -50, and mostly greedy actions follow that optimism further up the hill
+    # than a random walk goes). A seed that misses ends at -200: it never reached the
+    # flag. Chosen by `python benchmarks/defaults.py --env MountainCar-v0`.
     "mountaincar": {
         "agent": dict(norm="layer_norm", learning_rate_decay=True, gamma=0.98, n_step=5,
                       train_period=4, epsilon_start=0.3, epsilon_end=0.07,
