@@ -105,6 +105,34 @@ def test_only_the_ray_runtime_module_imports_ray():
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
+@pytest.mark.edge
+def test_a_local_ray_start_that_times_out_is_tried_again(tmp_path, monkeypatch):
+    # Ray gives its raylet 30 s to register; on a loaded machine the first start can miss
+    # that. A stand-in host (no Ray) replies with Ray's timeout twice, then an address;
+    # any other error is not retried.
+    from qlearn.distributed import ray_runtime
+
+    count = tmp_path / "starts"
+    host = ("import json, sys, pathlib\n"
+            f"p = pathlib.Path({str(count)!r}); n = len(p.read_text()) if p.exists() else 0\n"
+            "p.write_text('x' * (n + 1))\n"
+            "error = json.loads(sys.argv[1])['error']\n"
+            "if n < 2 or error != 'The current node timed out during startup.':\n"
+            "    print(json.dumps({'error': error}), flush=True); sys.exit(1)\n"
+            "print(json.dumps({'address': 'here:1'}), flush=True); sys.stdin.read()\n")
+    monkeypatch.setattr(ray_runtime, "_HOST_CODE", host)
+    timeout = {"error": "The current node timed out during startup."}
+    assert ray_runtime._start_local("test", "x", timeout) == "here:1"
+    assert count.read_text() == "xxx"
+    process = ray_runtime._LOCAL.pop("process")
+    process.stdin.close()
+    assert process.wait(30) == 0
+    count.unlink()
+    with pytest.raises(ConfigError, match="cannot start a local Ray instance \\(no port\\)"):
+        ray_runtime._start_local("test", "x", {"error": "no port"})
+    assert count.read_text() == "x"
+
+
 # ----- on a local Ray instance -------------------------------------------------------------
 @pytest.fixture
 def local_ray(monkeypatch):

@@ -19,6 +19,7 @@ import atexit
 import json
 import os
 import select
+import signal
 import socket
 import subprocess
 import sys
@@ -62,6 +63,9 @@ def check_address(address: str | None) -> None:
 
 _LOCAL: dict = {}  # the process hosting this process's local Ray instance
 _START_TIMEOUT_S = 300.0
+# Ray gives a new node's raylet 30 s to register (a constant in ray._private.node); a
+# loaded machine can miss that, and a second try usually makes it.
+_START_ATTEMPTS = 3
 # The host process: start Ray's head (its processes are this one's children), print the
 # address, and keep it until stdin closes (asked to stop, or the parent is gone).
 _HOST_CODE = """
@@ -88,19 +92,25 @@ def _start_local(field: str, value, options: dict) -> str:
     # Its own session: a Ctrl-C at the terminal reaches only the driver, which stops the
     # run and then this host (the host's own KeyboardInterrupt traceback once showed
     # after "qlearn: interrupted").
-    process = subprocess.Popen([sys.executable, "-c", _HOST_CODE, json.dumps(options)],
-                               stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
-                               start_new_session=True)
-    ready, _, _ = select.select([process.stdout], [], [], _START_TIMEOUT_S)
-    line = process.stdout.readline() if ready else ""
-    reply = json.loads(line) if line.startswith("{") else {"error": "no reply"}
-    if "address" not in reply:
-        process.kill()
+    for _ in range(_START_ATTEMPTS):
+        process = subprocess.Popen([sys.executable, "-c", _HOST_CODE, json.dumps(options)],
+                                   stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                   text=True, start_new_session=True)
+        ready, _, _ = select.select([process.stdout], [], [], _START_TIMEOUT_S)
+        line = process.stdout.readline() if ready else ""
+        reply = json.loads(line) if line.startswith("{") else {"error": "no reply"}
+        if "address" in reply:
+            _LOCAL["process"] = process
+            return reply["address"]
+        try:  # the host and whatever of Ray it started (its session's process group)
+            os.killpg(process.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
         process.wait()
-        raise ConfigError(field, value, f"cannot start a local Ray instance "
-                          f"({reply['error']})")
-    _LOCAL["process"] = process
-    return reply["address"]
+        process.stdout.close()
+        if "timed out during startup" not in reply["error"]:
+            break
+    raise ConfigError(field, value, f"cannot start a local Ray instance ({reply['error']})")
 
 
 def shutdown() -> None:
