@@ -50,10 +50,11 @@ def test_acrobot_takes_its_preset_and_ends_learnt():
 @pytest.mark.slow
 def test_mountaincar_takes_its_preset_and_ends_at_the_flag():
     # --env MountainCar-v0 takes the mountaincar preset (120k env steps, 20 evaluation
-    # episodes; benchmarks/defaults.py --env MountainCar-v0: 21 of 30 seeds end >= -110,
-    # the goal set by the RL Zoo's -100.8; a seed that never finds the flag ends at -200,
-    # the episode cap). Three seeds vmapped (about 90 s here): at least two FINAL
-    # evaluations must be >= -110 (on this machine all three are, at -100 to -103).
+    # episodes; benchmarks/defaults.py --env MountainCar-v0 and benchmarks/zoo.py: 29 of
+    # 40 seeds end >= -110, the goal set by the RL Zoo's -100.8; a seed that never finds
+    # the flag ends at -200, the episode cap). Three seeds vmapped (about 90 s here): at
+    # least two FINAL evaluations must be >= -110 (on this machine all three are, at -100
+    # to -103).
     agent, train = qlearn.api.make_configs(env="MountainCar-v0", num_seeds=3,
                                            preset=qlearn.presets.for_env("MountainCar-v0"))
     assert train.preset == "mountaincar" and train.num_eval_episodes >= 20
