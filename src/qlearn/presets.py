@@ -140,15 +140,17 @@ PRESETS: dict[str, dict[str, dict]] = {
     # greedy episodes, in 8 of 10 seeds): the zoo's values (256-256, batch 128, replay
     # 50k, target copy every 250 env steps, one gradient step per env step, epsilon
     # 1 -> 0.1 over the first 12%, Huber loss, gradient norm 10) with qlearn's
-    # stabilisers (LayerNorm, Double DQN, lr 1e-3 decaying linearly to 0); 4 envs, so
-    # an iteration is 4 env steps and 4 gradient steps. 10 seeds (2026-12-15,
-    # docs/benchmarks.md): 7 end >= 150, the others at 149.1, 124.9 and 104.9; IQM 198.7.
+    # stabilisers (LayerNorm, Double DQN, lr 1e-3 decaying linearly to 0) and 3-step
+    # returns; 4 envs, so an iteration is 4 env steps and 4 gradient steps. Seeds 0-9
+    # (2026-12-15, docs/benchmarks.md): 8 end >= 150 (the others at 127.4 and 138.1),
+    # IQM 186.5; with 1-step returns 7 (IQM 198.7).
     "lunarlander": {
         "agent": dict(hidden_sizes=(256, 256), norm="layer_norm", learning_rate=1e-3,
                       learning_rate_decay=True, batch_size=128, buffer_size=50_000,
                       learning_starts=1_000, gamma=0.99, target_update_period=250,
                       train_period=4, num_gradient_steps=4, epsilon_decay_steps=12_000,
-                      epsilon_end=0.1, loss="huber", double_q=True, max_grad_norm=10.0),
+                      epsilon_end=0.1, loss="huber", double_q=True, max_grad_norm=10.0,
+                      n_step=3),
         "train": dict(num_envs=4, total_steps=100_000, eval_period=10_000,
                       num_eval_episodes=20),
     },
