@@ -29,6 +29,19 @@ def test_the_defaults_end_solved():
     assert all(value >= SOLVED for value in ends.values()), ends
 
 
+def _final_evaluations_with_the_env_preset(env_id: str, preset: str, steps: int) -> dict:
+    """Three seeds vmapped with the preset ``--env env_id`` takes: {seed: final eval}."""
+    agent, train = qlearn.api.make_configs(env=env_id, num_seeds=3,
+                                           preset=qlearn.presets.for_env(env_id))
+    assert train.preset == preset and train.num_eval_episodes >= 20
+    result = qlearn.train(agent, train_config=train, out=None)
+    last = max(row["step"] for row in result.metrics)
+    ends = {row["seed"]: row["eval_return_mean"] for row in result.metrics
+            if row["step"] == last}
+    assert last == steps and sorted(ends) == [0, 1, 2]
+    return ends
+
+
 @pytest.mark.slow
 def test_acrobot_takes_its_preset_and_ends_learnt():
     # --env Acrobot-v1 takes the acrobot preset (100k env steps, 20 evaluation episodes;
@@ -36,14 +49,7 @@ def test_acrobot_takes_its_preset_and_ends_learnt():
     # score, the lowest at -87). Three seeds vmapped; each FINAL evaluation must be >= -100
     # (a random policy scores about -500, the episode cap), with a margin for the
     # seed-to-seed spread that a 3-seed test cannot judge at -80.
-    agent, train = qlearn.api.make_configs(env="Acrobot-v1", num_seeds=3,
-                                           preset=qlearn.presets.for_env("Acrobot-v1"))
-    assert train.preset == "acrobot" and train.num_eval_episodes >= 20
-    result = qlearn.train(agent, train_config=train, out=None)
-    last = max(row["step"] for row in result.metrics)
-    ends = {row["seed"]: row["eval_return_mean"] for row in result.metrics
-            if row["step"] == last}
-    assert last == 100_000 and sorted(ends) == [0, 1, 2]
+    ends = _final_evaluations_with_the_env_preset("Acrobot-v1", "acrobot", 100_000)
     assert all(value >= -100 for value in ends.values()), ends
 
 
@@ -55,12 +61,5 @@ def test_mountaincar_takes_its_preset_and_ends_at_the_flag():
     # the flag ends at -200, the episode cap). Three seeds vmapped (about 90 s here): at
     # least two FINAL evaluations must be >= -110 (on this machine all three are, at -100
     # to -103).
-    agent, train = qlearn.api.make_configs(env="MountainCar-v0", num_seeds=3,
-                                           preset=qlearn.presets.for_env("MountainCar-v0"))
-    assert train.preset == "mountaincar" and train.num_eval_episodes >= 20
-    result = qlearn.train(agent, train_config=train, out=None)
-    last = max(row["step"] for row in result.metrics)
-    ends = {row["seed"]: row["eval_return_mean"] for row in result.metrics
-            if row["step"] == last}
-    assert last == 120_000 and sorted(ends) == [0, 1, 2]
+    ends = _final_evaluations_with_the_env_preset("MountainCar-v0", "mountaincar", 120_000)
     assert sum(value >= -110 for value in ends.values()) >= 2, ends
