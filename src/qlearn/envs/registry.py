@@ -62,6 +62,12 @@ def known_ids() -> list[str]:
             + [i for i in tabular_ids() if i not in TABULAR_ALIASES])
 
 
+def built_in(env_id: str) -> bool:
+    """Whether the id's code ships with qlearn, gymnax or Gymnasium (an id registered
+    with gymnax at run time does not): then the id and the packages' versions name it."""
+    return env_id in gymnax_modules.BUILTIN or env_id in PROBES or env_id in tabular_ids()
+
+
 def make(env_id: str, repeat_action_probability: float = 0.0):
     """Build (env, env_params) for a JAX-native environment id.
 

@@ -9,7 +9,9 @@ import jax
 
 
 def enable_compilation_cache(path: str | None = None) -> None:
-    """Use JAX's persistent compilation cache so repeat runs skip compiling.
+    """Use JAX's persistent compilation cache so repeat runs skip compiling; the JAX-native
+    loop keeps its traced programs in the same folder (``qlearn-programs/``, see
+    ``qlearn.loops.program_cache``), so they skip tracing and lowering as well.
 
     The folder is ``path``, else $QLEARN_CACHE_DIR, else ~/.cache/qlearn/jax; set
     QLEARN_CACHE_DIR to an empty string to disable it.

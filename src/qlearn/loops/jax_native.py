@@ -18,6 +18,7 @@ Structure of one iteration (``num_envs * collect_steps`` env steps):
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import jax
@@ -29,7 +30,7 @@ from qlearn.core import seeding
 from qlearn.diagnostics.overestimation import overestimation
 from qlearn.envs import registry, spaces
 from qlearn.errors import require
-from qlearn.loops import interfaces, offline, rollout, skeleton
+from qlearn.loops import interfaces, offline, program_cache, rollout, skeleton
 from qlearn.loops.train_config import TrainConfig
 from qlearn.replay import dataset, prioritized, uniform
 
@@ -88,6 +89,12 @@ class JaxNativeTrainer(interfaces.Trainer):
     resumable = True
 
     def __init__(self, agent_config, train_config: TrainConfig, env=None, env_params=None):
+        # what the traced programs close over, for qlearn.loops.program_cache: the configs
+        # (the seed only picks the keys, which are arguments). An env object, an env
+        # registered at run time or a dataset cannot be named so: those runs always trace.
+        named = env is None and not train_config.offline and registry.built_in(train_config.env)
+        self._program_key = (repr((agent_config, dataclasses.replace(train_config, seed=0)))
+                             if named else None)
         if env is None:
             env, env_params = registry.make(train_config.env,
                                             train_config.repeat_action_probability)
@@ -336,14 +343,16 @@ class JaxNativeTrainer(interfaces.Trainer):
 
     # ----- the skeleton's Trainer interface (every seed at once) ----------------------
     def init_state(self, hyperparams) -> JaxNativeState:
-        init = jax.jit(jax.vmap(self.init, in_axes=(0, None)),
-                       compiler_options=skeleton.RUN_ONCE_COMPILER_OPTIONS)
+        init = program_cache.cached_jit(jax.vmap(self.init, in_axes=(0, None)), "init",
+                                        self._program_key,
+                                        compiler_options=skeleton.RUN_ONCE_COMPILER_OPTIONS)
         return init(seed_keys(self.train_config), hyperparams)
 
     def run_chunk(self, state, hyperparams, plan):
         if self._run_chunk is None:
-            self._run_chunk = jax.jit(jax.vmap(self.chunk, in_axes=(0, None, None)),
-                                      donate_argnums=0)
+            self._run_chunk = program_cache.cached_jit(
+                jax.vmap(self.chunk, in_axes=(0, None, None)), "chunk", self._program_key,
+                donate_argnums=0)
         start, num_iterations, evaluate = plan
         state, metrics = self._run_chunk(
             state, hyperparams, (jnp.int32(start), jnp.int32(num_iterations),

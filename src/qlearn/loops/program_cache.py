@@ -1,0 +1,177 @@
+"""Traced programs kept on disk, so that a repeat run skips tracing and lowering too.
+
+JAX's persistent compilation cache (``qlearn.experiment.compile_cache``) keeps XLA's
+compiled executables, but every new process still traces the Python functions and lowers
+them to StableHLO before it can look an executable up: for the default CartPole run on a
+2-core CPU that is about 3.5 s of the 5 s between the imports and the first chunk.
+``cached_jit`` keeps the lowered program itself (``jax.export``, serialised) in
+``<compilation cache dir>/qlearn-programs``; a later process reads it back and goes
+straight to compiling, which the compilation cache answers.
+
+A program file is found by a digest of everything its trace depends on: a key from the
+caller (the loop passes its configs), the structure, shapes and dtypes of the arguments,
+the jit options, qlearn's own source files, the versions of JAX, jaxlib, Flax, Optax,
+gymnax and Gymnasium, JAX's configuration, the backend and XLA_FLAGS. The stored program
+is the one ``jax.jit`` would run (the first run runs it too), so a run computes the same
+bits whether it traced or read its program. Without a compilation cache directory, with
+no key, or where JAX cannot export the function, ``cached_jit`` is plain ``jax.jit``.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import importlib
+import importlib.metadata
+import io
+import os
+import pickle
+import sys
+import tempfile
+from pathlib import Path
+
+import jax
+import numpy as np
+from jax import export
+
+FOLDER = "qlearn-programs"
+
+
+def cached_jit(fn, name: str, key: str | None, donate_argnums=(), **jit_options):
+    """``jax.jit(fn, donate_argnums=..., **jit_options)``, whose traced program is read
+    from (or written to) the program cache when ``key`` is given and a compilation cache
+    directory is set. ``name`` labels the file; ``key`` must determine everything ``fn``
+    closes over. Positional arguments only."""
+    donate = (donate_argnums,) if isinstance(donate_argnums, int) else tuple(donate_argnums)
+    folder = _folder()
+    if key is None or folder is None:
+        return jax.jit(fn, donate_argnums=donate, **jit_options)
+    programs = {}
+
+    def call(*args):
+        leaves, in_tree = jax.tree.flatten(args)
+        avals = tuple((np.shape(x), str(_dtype(x))) for x in leaves)
+        signature = (in_tree, avals)
+        if signature not in programs:
+            programs[signature] = _program(fn, name, key, folder, args, donate, jit_options)
+        run, out_tree = programs[signature]
+        if out_tree is None:  # not exportable: plain jit
+            return run(*args)
+        return jax.tree.unflatten(out_tree, run(*leaves))
+
+    return call
+
+
+def _program(fn, name, key, folder, args, donate, jit_options):
+    leaves, in_tree = jax.tree.flatten(args)
+    specs = [jax.ShapeDtypeStruct(np.shape(x), _dtype(x)) for x in leaves]
+    digest = hashlib.sha256(repr((name, key, str(in_tree), [(s.shape, str(s.dtype))
+                                                           for s in specs],
+                                  donate, sorted(jit_options.items()), _environment()))
+                            .encode()).hexdigest()[:40]
+    path = folder / f"{name}-{digest}.bin"
+    # the flat program's donated inputs: every leaf of each donated argument
+    counts = [len(jax.tree.leaves(a)) for a in args]
+    flat_donate = tuple(i for arg, count in enumerate(counts) if arg in donate
+                        for i in range(sum(counts[:arg]), sum(counts[:arg]) + count))
+    exported, out_tree = _read(path)
+    if exported is None:
+        if path.with_suffix(".unsupported").exists():
+            return jax.jit(fn, donate_argnums=donate, **jit_options), None
+        tree = {}
+
+        def flat(*flat_leaves):
+            out, tree["out"] = jax.tree.flatten(fn(*jax.tree.unflatten(in_tree, flat_leaves)))
+            return out
+
+        try:
+            exported = export.export(jax.jit(flat))(*specs)
+            blob = _dumps((bytes(exported.serialize()), tree["out"]))
+        except Exception:  # e.g. a host callback or a custom call export cannot keep
+            _write(path.with_suffix(".unsupported"), b"")
+            return jax.jit(fn, donate_argnums=donate, **jit_options), None
+        out_tree = tree["out"]
+        _write(path, blob)
+    return jax.jit(exported.call, donate_argnums=flat_donate, **jit_options), out_tree
+
+
+def _dtype(x):
+    return jax.dtypes.canonicalize_dtype(x.dtype if hasattr(x, "dtype") else np.result_type(x))
+
+
+def _class(module: str, qualname: str):
+    """The class ``module.qualname``, from its module as already loaded where it is."""
+    found = sys.modules.get(module) or importlib.import_module(module)
+    for part in qualname.split("."):
+        found = getattr(found, part)
+    return found
+
+
+class _Pickler(pickle.Pickler):
+    """Names each class by ``_class``: the tree of a program's output holds gymnax's
+    env-state classes, whose modules qlearn loads without their package's ``__init__``
+    (``qlearn.envs.gymnax_modules``); pickle's own lookup by name would import the package
+    (every env gymnax has, seaborn's among them) when writing and when reading."""
+
+    def reducer_override(self, obj):
+        if isinstance(obj, type) and obj.__module__ != "builtins":
+            return _class, (obj.__module__, obj.__qualname__)
+        return NotImplemented
+
+
+def _dumps(obj) -> bytes:
+    buffer = io.BytesIO()
+    _Pickler(buffer).dump(obj)
+    return buffer.getvalue()
+
+
+def _read(path: Path):
+    try:
+        blob, out_tree = pickle.loads(path.read_bytes())
+        return export.deserialize(bytearray(blob)), out_tree
+    except Exception:  # missing, truncated, or written by another version: trace again
+        return None, None
+
+
+def _write(path: Path, data: bytes) -> None:
+    try:
+        with tempfile.NamedTemporaryFile(dir=path.parent, delete=False) as f:
+            f.write(data)
+        os.replace(f.name, path)
+    except OSError:  # a read-only or full cache folder costs the next run a trace only
+        pass
+
+
+def _folder() -> Path | None:
+    root = jax.config.jax_compilation_cache_dir
+    if not root:
+        return None
+    folder = Path(root) / FOLDER
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None
+    return folder
+
+
+def _environment() -> tuple:
+    return (_installed(), jax.default_backend(), jax.devices()[0].device_kind,
+            os.environ.get("XLA_FLAGS", ""),
+            sorted((k, repr(v)) for k, v in jax.config.values.items()))
+
+
+@functools.lru_cache(maxsize=1)
+def _installed() -> tuple:
+    """qlearn's source files (a digest) and the versions of what its traces call."""
+    digest = hashlib.sha256()
+    package = Path(__file__).resolve().parents[1]
+    for file in sorted(package.rglob("*.py")):
+        digest.update(str(file.relative_to(package)).encode())
+        digest.update(file.read_bytes())
+    versions = []
+    for dist in ("jax", "jaxlib", "flax", "optax", "gymnax", "gymnasium"):
+        try:
+            versions.append(importlib.metadata.version(dist))
+        except importlib.metadata.PackageNotFoundError:
+            versions.append(None)
+    return digest.hexdigest(), tuple(versions), sys.version_info[:2]

@@ -1,0 +1,166 @@
+"""qlearn.loops.program_cache: traced programs read back from disk, same bits, no trace."""
+
+import pickle
+import sys
+import types
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import struct
+
+from qlearn.loops import program_cache
+
+
+@pytest.fixture
+def cache_dir(tmp_path):
+    """A fresh compilation cache directory for the test, the session's restored after."""
+    before = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path))
+    yield tmp_path
+    jax.config.update("jax_compilation_cache_dir", before)
+
+
+def _traced_twice(key="k", donate=()):
+    """(outputs, traces) of two cached_jit functions built one after the other (two
+    "processes"), and the files in the program folder."""
+    traces = []
+
+    def make_fn():  # a new function object each time, as in a new process
+        def fn(x, tree):
+            traces.append(1)
+            return {"sum": x * 2.0 + tree["a"], "pair": (x, tree["b"] + 1)}
+        return fn
+
+    args = (jnp.arange(3.0), {"a": jnp.float32(0.5), "b": jnp.int32(4)})
+    first = program_cache.cached_jit(make_fn(), "toy", key, donate_argnums=donate)(*args)
+    traced_first = len(traces)
+    second = program_cache.cached_jit(make_fn(), "toy", key, donate_argnums=donate)(*args)
+    return first, second, traced_first, len(traces) - traced_first
+
+
+@pytest.mark.unit
+def test_a_second_process_reads_the_program_and_does_not_trace(cache_dir):
+    first, second, traced_first, traced_second = _traced_twice()
+    assert traced_first == 1 and traced_second == 0
+    assert jax.tree.structure(first) == jax.tree.structure(second)
+    for a, b in zip(jax.tree.leaves(first), jax.tree.leaves(second)):
+        assert a.dtype == b.dtype and np.array_equal(a, b)
+    np.testing.assert_array_equal(second["sum"], [0.5, 2.5, 4.5])
+    assert second["pair"][1] == 5
+    assert len(list((cache_dir / program_cache.FOLDER).glob("toy-*.bin"))) == 1
+
+
+@pytest.mark.unit
+def test_another_key_or_shape_is_another_program(cache_dir):
+    _traced_twice("k1")
+    _, _, traced_first, traced_second = _traced_twice("k2")
+    assert (traced_first, traced_second) == (1, 0)
+    calls = []
+    f = program_cache.cached_jit(lambda x: calls.append(1) or x + 1, "shape", "k")
+    f(jnp.zeros(2))
+    f(jnp.zeros(3))
+    f(jnp.zeros(2))
+    assert len(calls) == 2
+    assert len(list((cache_dir / program_cache.FOLDER).glob("*.bin"))) == 4
+
+
+@pytest.mark.edge
+def test_a_damaged_program_file_is_traced_again_and_rewritten(cache_dir):
+    _traced_twice()
+    [path] = (cache_dir / program_cache.FOLDER).glob("toy-*.bin")
+    path.write_bytes(b"not a program")
+    _, second, traced_first, traced_second = _traced_twice()
+    assert traced_first == 1 and traced_second == 0  # the first rewrote it
+    np.testing.assert_array_equal(second["sum"], [0.5, 2.5, 4.5])
+
+
+@pytest.mark.edge
+def test_without_a_cache_dir_or_a_key_it_is_plain_jit(cache_dir):
+    jax.config.update("jax_compilation_cache_dir", "")
+    assert _traced_twice()[2:] == (1, 1)
+    jax.config.update("jax_compilation_cache_dir", str(cache_dir))
+    assert _traced_twice(key=None)[2:] == (1, 1)
+    assert not list(cache_dir.rglob("*.bin"))
+
+
+@pytest.mark.edge
+def test_a_function_export_cannot_keep_falls_back_to_jit(cache_dir):
+    seen = []
+
+    def fn(x):
+        jax.debug.callback(lambda v: seen.append(float(v)), x[0])
+        return x + 1
+
+    for _ in range(2):
+        out = program_cache.cached_jit(fn, "callback", "k")(jnp.ones(2))
+        jax.effects_barrier()
+    np.testing.assert_array_equal(out, [2.0, 2.0])
+    assert seen == [1.0, 1.0]
+    assert list((cache_dir / program_cache.FOLDER).glob("callback-*.unsupported"))
+
+
+@pytest.mark.unit
+def test_donated_arguments_stay_donated(cache_dir):
+    def fn(state, step):
+        return {"w": state["w"] + step}
+
+    for _ in range(2):  # write, then read
+        state = {"w": jnp.ones(4)}
+        out = program_cache.cached_jit(fn, "donate", "k", donate_argnums=0)(state,
+                                                                           jnp.float32(1))
+        np.testing.assert_array_equal(out["w"], 2.0)
+        assert state["w"].is_deleted()
+
+
+@struct.dataclass
+class _Held:
+    value: jax.Array
+
+
+@pytest.mark.unit
+def test_a_tree_class_is_named_by_its_loaded_module_without_importing_it(monkeypatch):
+    # gymnax's env-state classes live in modules qlearn loads without their package's
+    # __init__; pickle's lookup by name would import the package (every gymnax env)
+    module = types.ModuleType("qlearn_tests_not_importable.states")
+    module._Held = _Held
+    monkeypatch.setattr(_Held, "__module__", module.__name__)
+    monkeypatch.setitem(sys.modules, module.__name__, module)
+    tree = jax.tree.structure(_Held(jnp.zeros(1)))
+    with pytest.raises(pickle.PicklingError):
+        pickle.dumps(tree)
+    assert pickle.loads(program_cache._dumps(tree)) == tree
+
+
+@pytest.mark.unit
+def test_a_training_run_reads_its_programs_back_and_computes_the_same_bits(cache_dir,
+                                                                          monkeypatch):
+    import qlearn
+    from qlearn.loops import jax_native
+
+    traces = []
+    chunk = jax_native.JaxNativeTrainer.chunk
+    monkeypatch.setattr(jax_native.JaxNativeTrainer, "chunk",
+                        lambda self, *a: traces.append(1) or chunk(self, *a))
+    options = dict(env="CartPole-v1", seeds=2, total_steps=3_072, eval_period=1_024,
+                   num_eval_episodes=2, learning_starts=1_024, hidden_sizes=(32,))
+
+    def run():
+        result = qlearn.train(**options)
+        rows = [{k: v for k, v in row.items() if k != "wall_s"} for row in result.metrics]
+        return repr(rows), jax.tree.leaves(result.params)  # repr: exact floats, nan == nan
+
+    jax.config.update("jax_compilation_cache_dir", "")
+    plain = run()
+    jax.config.update("jax_compilation_cache_dir", str(cache_dir))
+    traces.clear()
+    written = run()
+    assert traces
+    traces.clear()
+    read = run()
+    assert not traces  # the chunk program came from the file
+    assert len(list((cache_dir / program_cache.FOLDER).glob("*.bin"))) == 2  # init, chunk
+    for other in (written, read):
+        assert other[0] == plain[0]
+        assert all(np.array_equal(a, b) for a, b in zip(other[1], plain[1]))
