@@ -64,10 +64,12 @@ ACROBOT = [
     dict(ZOO_EXPLORATION, n_step=3),
     dict(ZOO_EXPLORATION, train_period=4, n_step=3),
     dict(ZOO_EXPLORATION, train_period=4, loss="huber", epsilon_end=0.01),
+    dict(ZOO_EXPLORATION, train_period=4, hidden_sizes=(256, 256), learning_rate=1e-3,
+         exploration="ez_greedy"),
 ]
 # MountainCar-v0: qlearn's defaults with the zoo's gamma (0.98) and exploration (epsilon
-# 1 -> 0.07 over the first 20% of the 120k steps); no candidate reached 8 of 10 on every
-# seed set yet (the table in docs/benchmarks.md).
+# 1 -> 0.07 over the first 20% of the 120k steps); candidate 14 (epsilon-z-greedy) is the
+# mountaincar preset, 10 of 10 on each of three seed sets (docs/benchmarks.md).
 ZOO_MOUNTAINCAR = dict(gamma=0.98, epsilon_decay_steps=24_000, epsilon_end=0.07)
 MOUNTAINCAR = [
     dict(ZOO_MOUNTAINCAR),
@@ -86,6 +88,12 @@ MOUNTAINCAR = [
     dict(ZOO_MOUNTAINCAR, train_period=4, n_step=5, epsilon_start=0.3,
          prioritized_replay=True),
     dict(ZOO_MOUNTAINCAR, train_period=2, n_step=5, epsilon_start=0.3),
+    # epsilon-z-greedy (Dabney et al. 2021): the random choices are actions held for
+    # zeta(2)-distributed durations (at most 100 steps)
+    dict(ZOO_MOUNTAINCAR, train_period=4, n_step=5, epsilon_start=0.3,
+         exploration="ez_greedy"),  # the preset
+    dict(ZOO_MOUNTAINCAR, train_period=4, n_step=5, exploration="ez_greedy"),
+    dict(ZOO_MOUNTAINCAR, train_period=4, n_step=3, exploration="ez_greedy"),
 ]
 TASKS = {
     "CartPole-v1": dict(base=BEFORE, candidates=CARTPOLE, seeds=20, steps=100_000,

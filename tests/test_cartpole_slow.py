@@ -56,10 +56,9 @@ def test_acrobot_takes_its_preset_and_ends_learnt():
 @pytest.mark.slow
 def test_mountaincar_takes_its_preset_and_ends_at_the_flag():
     # --env MountainCar-v0 takes the mountaincar preset (120k env steps, 20 evaluation
-    # episodes; benchmarks/defaults.py --env MountainCar-v0 and benchmarks/zoo.py: 29 of
-    # 40 seeds end >= -110, the goal set by the RL Zoo's -100.8; a seed that never finds
-    # the flag ends at -200, the episode cap). Three seeds vmapped (about 90 s here): at
-    # least two FINAL evaluations must be >= -110 (on this machine all three are, at -100
-    # to -103).
+    # episodes, epsilon-z-greedy; benchmarks/defaults.py --env MountainCar-v0: 30 of 30
+    # seeds end >= -110, the goal set by the RL Zoo's -100.8; a seed that never finds the
+    # flag ends at -200, the episode cap). Three seeds vmapped (90-250 s here): at least
+    # two FINAL evaluations must be >= -110.
     ends = _final_evaluations_with_the_env_preset("MountainCar-v0", "mountaincar", 120_000)
     assert sum(value >= -110 for value in ends.values()) >= 2, ends

@@ -171,9 +171,11 @@ def test_relative_links_resolve(page):
 def test_readme_is_short_and_keeps_the_quick_start():
     text = (ROOT / "README.md").read_text()
     assert len(text.splitlines()) <= 150
+    tests = ("python3 -m venv .venv && .venv/bin/pip install -e '.[test]' && "
+             ".venv/bin/python -m pytest -n auto --dist loadscope\n")
     assert ("python3 -m venv .venv && .venv/bin/pip install -e . && .venv/bin/qlearn train\n"
-            "python3 -m venv .venv && .venv/bin/pip install -e '.[test]' && "
-            ".venv/bin/python -m pytest\n") in text
+            + tests) in text
+    assert tests in (ROOT / ".ci" / "run").read_text()  # CI runs the README's command
 
 
 def test_mkdocs_build_strict(tmp_path):

@@ -155,19 +155,21 @@ PRESETS: dict[str, dict[str, dict]] = {
                       num_eval_episodes=20),
     },
     # MountainCar-v0 (gymnax), towards the RL Zoo's DQN score (-100.8 at 120k env steps;
-    # goal >= -110 at the END, 20 greedy episodes, in 8 of 10 seeds: 9, 5 and 7 of 10 on
-    # three seed sets, 8 of 10 in benchmarks/zoo.py; docs/benchmarks.md): qlearn's
-    # defaults with the zoo's gamma 0.98 and final epsilon 0.07, 5-step returns (the -1
-    # per step reaches back from the flag 5 steps per update), one update per 4 env
-    # steps, and exploration that starts at epsilon 0.3, not 1 (our reading of why it
-    # helps: the untrained network's values, near 0, are optimistic against the true
-    # ones, near -50, and mostly greedy actions follow that optimism further up the hill
-    # than a random walk goes). A seed that misses ends at -200: it never reached the
-    # flag. Chosen by `python benchmarks/defaults.py --env MountainCar-v0`.
+    # goal >= -110 at the END, 20 greedy episodes, in 8 of 10 seeds: 10 of 10 on each of
+    # three seed sets; docs/benchmarks.md): qlearn's defaults with the zoo's gamma 0.98
+    # and final epsilon 0.07, 5-step returns (the -1 per step reaches back from the flag
+    # 5 steps per update), one update per 4 env steps, exploration that starts at
+    # epsilon 0.3, not 1 (our reading of why it helps: the untrained network's values,
+    # near 0, are optimistic against the true ones, near -50, and mostly greedy actions
+    # follow that optimism further up the hill than a random walk goes), and
+    # epsilon-z-greedy: each random choice is an action held for a zeta(2) number of
+    # steps, so a random push can last long enough to climb (with plain epsilon-greedy,
+    # 21 of 30 seeds; the others never reached the flag and ended at -200). Chosen by
+    # `python benchmarks/defaults.py --env MountainCar-v0`.
     "mountaincar": {
         "agent": dict(norm="layer_norm", learning_rate_decay=True, gamma=0.98, n_step=5,
                       train_period=4, epsilon_start=0.3, epsilon_end=0.07,
-                      epsilon_decay_steps=24_000),
+                      epsilon_decay_steps=24_000, exploration="ez_greedy"),
         "train": dict(total_steps=120_000, eval_period=10_000, num_eval_episodes=20),
     },
 }

@@ -56,11 +56,17 @@ class DQNConfig:
         1-eps+eps/|A|, the form of Sutton & Barto 5.4, the DQN paper and rlax) or
         "boltzmann". The two greedy forms agree at eps_mixture = eps |A|/(|A|-1), so a
         paper's epsilon explores slightly more under "epsilon_greedy"; use
-        "epsilon_greedy_mixture" to reproduce a paper's setting.
+        "epsilon_greedy_mixture" to reproduce a paper's setting. "ez_greedy"
+        (epsilon-z-greedy, Dabney et al. 2021; jax_native loop only): with probability
+        eps a uniform random action held for n ~ zeta(ez_exponent) steps (at most
+        ez_max_duration), else greedy; needs multi_step_correction "none".
       epsilon_start, epsilon_end: exploration schedule end points in [0, 1].
       epsilon_decay_steps: env steps over which epsilon moves from start to end (>= 1).
       epsilon_schedule: "linear", "exponential" or "constant" (epsilon_start throughout).
       temperature: Boltzmann temperature (> 0), used when exploration is "boltzmann".
+      ez_exponent: the exponent mu > 1 of ez_greedy's durations, P(n) ~ n^-mu (2: the
+        paper's).
+      ez_max_duration: the longest ez_greedy option in env steps (1 to 10,000).
       n_step: transitions per target (n >= 1): windows of n consecutive steps of one
         environment are replayed, cut at episode ends.
       multi_step_correction: how the n-step target treats replayed actions that the
@@ -119,6 +125,8 @@ class DQNConfig:
     epsilon_decay_steps: int = 40_000
     epsilon_schedule: str = "linear"
     temperature: float = 1.0
+    ez_exponent: float = 2.0
+    ez_max_duration: int = 100
     n_step: int = 1
     multi_step_correction: str = "none"
     td_lambda: float = 0.9
@@ -140,6 +148,7 @@ class DQNConfig:
         """Check every field; a bad one is a one-line ConfigError."""
         check_replay_agent(self)
         check_ints(self, ("n_step",))
+        check_ints(self, ("ez_max_duration",), highest=10_000)  # one logit per duration
         check_ints(self, ("num_atoms",), lowest=2)
         check_bools(self, ("double_q", "learning_rate_decay", "dueling", "prioritized_replay",
                            "distributional", "noisy_nets"))
@@ -157,6 +166,11 @@ class DQNConfig:
         require(not self.distributional or self.multi_step_correction == "none",
                 "multi_step_correction", self.multi_step_correction,
                 'must be "none" with distributional (C51 targets are uncorrected n-step)')
+        require(is_number(self.ez_exponent) and self.ez_exponent > 1, "ez_exponent",
+                self.ez_exponent, "must be a number > 1")
+        require(self.exploration != "ez_greedy" or self.multi_step_correction == "none",
+                "multi_step_correction", self.multi_step_correction,
+                'must be "none" with ez_greedy (its behaviour policy carries an option)')
         require(is_number(self.max_importance_ratio) and self.max_importance_ratio > 0,
                 "max_importance_ratio", self.max_importance_ratio,
                 "must be > 0 (inf: no truncation)")

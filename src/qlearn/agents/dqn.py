@@ -114,6 +114,14 @@ class DQN:
         return schedules.linear(hyperparams["importance_exponent_start"],
                                 hyperparams["importance_exponent_end"], self.total_steps)(step)
 
+    def _acting_values(self, state: DQNState, hyperparams, key, obs):
+        """(the key left for the action draws, Q of the batch; noisy nets: one noise draw
+        from ``key`` for the batch)."""
+        noise_key = None
+        if self.config.noisy_nets:
+            key, noise_key = jax.random.split(key)
+        return key, self.q_values(state.params, obs, noise_key, hyperparams)
+
     def act(self, state: DQNState, hyperparams, key, obs, step):
         """Exploratory actions for a batch of observations (noisy nets: one noise draw
         from ``key`` for the batch).
@@ -121,10 +129,7 @@ class DQN:
         Returns:
           actions [batch] int32 and their behaviour probabilities [batch].
         """
-        noise_key = None
-        if self.config.noisy_nets:
-            key, noise_key = jax.random.split(key)
-        q = self.q_values(state.params, obs, noise_key, hyperparams)
+        key, q = self._acting_values(state, hyperparams, key, obs)
         parameter = self.exploration_parameter(hyperparams, step)
         probs = jax.vmap(exploration.policy_probs, in_axes=(None, 0, None))(
             self.config.exploration, q, parameter
@@ -132,6 +137,22 @@ class DQN:
         keys = jax.random.split(key, obs.shape[0])
         actions, action_probs = jax.vmap(exploration.sample_action)(keys, probs)
         return actions, action_probs
+
+    def act_with_option(self, state: DQNState, hyperparams, key, obs, step, option):
+        """``act`` for ez_greedy, which carries an option per observation's env.
+
+        Args:
+          option: (held actions [batch] int32, steps left [batch] int32; 0: none).
+        Returns:
+          actions [batch] int32, their probabilities given the options, the new options.
+        """
+        key, q = self._acting_values(state, hyperparams, key, obs)
+        actions, probs, left = jax.vmap(
+            exploration.ez_greedy_step, in_axes=(0, 0, 0, 0, None, None, None))(
+            jax.random.split(key, obs.shape[0]), q, option[0], option[1],
+            self.exploration_parameter(hyperparams, step), hyperparams["ez_exponent"],
+            self.config.ez_max_duration)
+        return actions, probs, (actions, left)
 
     def greedy_actions(self, params, obs):
         """argmax_a Q(obs, a) for a batch of observations (lowest index on ties)."""

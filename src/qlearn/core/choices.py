@@ -6,6 +6,6 @@ name's meaning is documented where it is implemented (``losses``, ``schedules``,
 
 LOSSES = ("huber", "squared")
 SCHEDULES = ("constant", "linear", "exponential")
-EXPLORATIONS = ("epsilon_greedy", "epsilon_greedy_mixture", "boltzmann")
+EXPLORATIONS = ("epsilon_greedy", "epsilon_greedy_mixture", "boltzmann", "ez_greedy")
 CORRECTIONS = ("none", "importance_sampling", "tree_backup", "retrace", "peng_q_lambda",
                "watkins_q_lambda")

@@ -24,6 +24,11 @@ So an epsilon copied from a paper's config explores slightly more under
 ``epsilon_greedy_mixture`` (or eps (|A| - 1) / |A|) to reproduce it.
 
 Ties in Q are broken towards the lowest action index (``jnp.argmax``).
+
+``ez_greedy_step`` is temporally extended epsilon-greedy (epsilon-z-greedy, Dabney,
+Ostrovski and Barreto 2021): its random choice is an action held for a drawn number of
+steps, so it carries an option (held action, steps left) from one step to the next and
+has no ``*_probs`` form.
 """
 
 from __future__ import annotations
@@ -83,6 +88,9 @@ def boltzmann_probs(q, temperature):
 
 def policy_probs(kind: str, q, parameter):
     """Dispatch on ``kind`` (static): parameter is eps for the greedy forms, T for boltzmann."""
+    if kind == "ez_greedy":
+        raise ValueError("exploration: 'ez_greedy' carries an option between steps; "
+                         "use ez_greedy_step")
     if kind == "epsilon_greedy":
         return epsilon_greedy_probs(q, parameter)
     if kind == "epsilon_greedy_mixture":
@@ -110,6 +118,45 @@ def sample_action(key, probs):
     point = cumulative[-1] * (1.0 - jax.random.uniform(key, (), cumulative.dtype))
     action = jnp.searchsorted(cumulative, point, method="compare_all").astype(jnp.int32)
     return action, probs[action]
+
+
+def zeta_duration(key, exponent, max_duration: int):
+    """A duration n in 1..max_duration with P(n) proportional to n^-exponent (the zeta
+    distribution truncated at ``max_duration``, a static int; exponent 2 is the paper's)."""
+    n = jnp.arange(1, max_duration + 1, dtype=jnp.float32)
+    return (jax.random.categorical(key, -exponent * jnp.log(n)) + 1).astype(jnp.int32)
+
+
+def ez_greedy_step(key, q, held_action, steps_left, epsilon, exponent, max_duration: int):
+    """One step of epsilon-z-greedy for one state (Dabney et al. 2021).
+
+    While an option runs (``steps_left`` > 0) its action is taken again. Otherwise, with
+    probability ``epsilon`` a new option starts: an action drawn uniformly from all
+    actions (the paper's form), taken now and held for n - 1 more steps, n ~
+    ``zeta_duration``; else the greedy action (one step, no option).
+
+    Args:
+      key: PRNG key.
+      q: [num_actions] action values.
+      held_action, steps_left: the option carried in (int32 scalars; steps_left 0: none).
+      epsilon: probability of starting an option when none runs.
+      exponent, max_duration: the duration distribution's (see ``zeta_duration``).
+    Returns:
+      (int32 action, which is also the option's held action from here; its probability
+      given the carried option: 1 while an option runs, else that of the mixture
+      epsilon-greedy draw; int32 steps the option has left after this one).
+    """
+    start_key, action_key, duration_key = jax.random.split(key, 3)
+    running = steps_left > 0
+    start = jnp.logical_and(jnp.logical_not(running), jax.random.uniform(start_key) < epsilon)
+    random_action = jax.random.randint(action_key, (), 0, q.shape[-1], jnp.int32)
+    action = jnp.where(running, held_action,
+                       jnp.where(start, random_action, jnp.argmax(q).astype(jnp.int32)))
+    prob = jnp.where(running, 1.0, epsilon_greedy_mixture_probs(q, epsilon)[action])
+    left = jnp.where(running, steps_left - 1,
+                     jnp.where(start, zeta_duration(duration_key, exponent, max_duration) - 1,
+                               0))
+    return action, prob.astype(q.dtype), left.astype(jnp.int32)
 
 
 def gaussian_or_uniform_action(key, greedy_action, low, high, noise_std, epsilon):

@@ -62,6 +62,9 @@ def validate(agent_config, train_config: TrainConfig, env=None) -> None:
     require(run.num_seeds == 1, "num_seeds", run.num_seeds, "must be 1 with the host loop")
     require(not run.diagnose_overestimation, "diagnose_overestimation", True,
             "is supported on the jax_native loop only")
+    require(getattr(agent_config, "exploration", None) != "ez_greedy", "exploration",
+            "ez_greedy", "is supported on the jax_native loop only (here: --exploration "
+            "epsilon_greedy, or --loop jax_native)")
     probe = gymnasium_vector.env_factory(run.env if env is None else env,
                                          run.repeat_action_probability)()
     try:

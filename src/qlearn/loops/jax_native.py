@@ -80,6 +80,8 @@ class JaxNativeState:
     step: jax.Array  # env steps so far (int32)
     episode_return: jax.Array  # [num_envs] running return of the current episodes
     book: skeleton.Bookkeeping
+    # ez_greedy's options (held actions, steps left: [num_envs] int32 each); else None
+    option: Any = None
 
 
 class JaxNativeTrainer(interfaces.Trainer):
@@ -108,6 +110,7 @@ class JaxNativeTrainer(interfaces.Trainer):
                      sizes)
         # on-policy agents (PQN) learn from their own rollouts: no replay, no target
         self.on_policy = not hasattr(self.agent, "sample")
+        self._ez_greedy = getattr(agent_config, "exploration", None) == "ez_greedy"
         self.offline = bool(train_config.offline)
         self.dataset, header = dataset.load(train_config.offline) if self.offline else (None, {})
         # slots between consecutive steps of one env in replay (n-step windows)
@@ -167,19 +170,26 @@ class JaxNativeTrainer(interfaces.Trainer):
             else:
                 buffer = uniform.init(example, self.agent_config.buffer_size)
             heldout_obs = self._collect_heldout(heldout_key)
+        no_option = jnp.zeros((self.train_config.num_envs,), jnp.int32)
         return JaxNativeState(
             agent=agent_state, buffer=buffer, env_state=env_state, obs=obs, key=key,
             step=jnp.zeros((), jnp.int32),
             episode_return=jnp.zeros((self.train_config.num_envs,), jnp.float32),
-            book=skeleton.new_bookkeeping(agent_state.params, heldout_obs))
+            book=skeleton.new_bookkeeping(agent_state.params, heldout_obs),
+            option=(no_option, no_option) if self._ez_greedy else None)
 
     def env_step(self, hyperparams, state: JaxNativeState):
         """One step of every env with the exploration policy: (state with the envs,
         key, step count and finished episodes moved on, the transitions [num_envs] with
         their PRE-reset next observations)."""
         key, act_key, env_key = jax.random.split(state.key, 3)
-        actions, action_probs = self.agent.act(state.agent, hyperparams, act_key, state.obs,
-                                               state.step)
+        option = state.option
+        if self._ez_greedy:
+            actions, action_probs, option = self.agent.act_with_option(
+                state.agent, hyperparams, act_key, state.obs, state.step, option)
+        else:
+            actions, action_probs = self.agent.act(state.agent, hyperparams, act_key,
+                                                   state.obs, state.step)
         next_obs, env_state, reward, terminated, truncated, info = self._step(
             env_key, state.env_state, actions)
         reward = reward.astype(jnp.float32)
@@ -189,8 +199,10 @@ class JaxNativeTrainer(interfaces.Trainer):
             obs=state.obs, action=actions, reward=reward, discount=discount,
             next_obs=info["final_observation"], action_prob=action_probs, last=done)
         episode_return = state.episode_return + reward
+        if option is not None:  # a new episode starts without an option
+            option = (option[0], jnp.where(done, 0, option[1]))
         state = state.replace(
-            env_state=env_state, obs=next_obs, key=key,
+            env_state=env_state, obs=next_obs, key=key, option=option,
             step=state.step + self.train_config.num_envs,
             episode_return=jnp.where(done, 0.0, episode_return),
             book=skeleton.count_episodes(state.book,

@@ -44,8 +44,9 @@ def cached_jit(fn, name: str, key: str | None, donate_argnums=(), **jit_options)
     closes over. Positional arguments only."""
     donate = (donate_argnums,) if isinstance(donate_argnums, int) else tuple(donate_argnums)
     folder = _folder()
+    plain = jax.jit(fn, donate_argnums=donate, **jit_options)
     if key is None or folder is None:
-        return jax.jit(fn, donate_argnums=donate, **jit_options)
+        return plain
     programs = {}
 
     def call(*args):
@@ -53,7 +54,8 @@ def cached_jit(fn, name: str, key: str | None, donate_argnums=(), **jit_options)
         avals = tuple((np.shape(x), str(_dtype(x))) for x in leaves)
         signature = (in_tree, avals)
         if signature not in programs:
-            programs[signature] = _program(fn, name, key, folder, args, donate, jit_options)
+            programs[signature] = _program(fn, plain, name, key, folder, args, leaves,
+                                           in_tree, donate, jit_options)
         run, out_tree = programs[signature]
         if out_tree is None:  # not exportable: plain jit
             return run(*args)
@@ -62,8 +64,9 @@ def cached_jit(fn, name: str, key: str | None, donate_argnums=(), **jit_options)
     return call
 
 
-def _program(fn, name, key, folder, args, donate, jit_options):
-    leaves, in_tree = jax.tree.flatten(args)
+def _program(fn, plain, name, key, folder, args, leaves, in_tree, donate, jit_options):
+    """(the jitted flat program, its output tree), or (``plain``, None) where the function
+    cannot be exported."""
     specs = [jax.ShapeDtypeStruct(np.shape(x), _dtype(x)) for x in leaves]
     digest = hashlib.sha256(repr((name, key, str(in_tree), [(s.shape, str(s.dtype))
                                                            for s in specs],
@@ -71,13 +74,16 @@ def _program(fn, name, key, folder, args, donate, jit_options):
                             .encode()).hexdigest()[:40]
     path = folder / f"{name}-{digest}.bin"
     # the flat program's donated inputs: every leaf of each donated argument
-    counts = [len(jax.tree.leaves(a)) for a in args]
-    flat_donate = tuple(i for arg, count in enumerate(counts) if arg in donate
-                        for i in range(sum(counts[:arg]), sum(counts[:arg]) + count))
+    flat_donate, start = [], 0
+    for arg, value in enumerate(args):
+        count = len(jax.tree.leaves(value))
+        if arg in donate:
+            flat_donate.extend(range(start, start + count))
+        start += count
     exported, out_tree = _read(path)
     if exported is None:
         if path.with_suffix(".unsupported").exists():
-            return jax.jit(fn, donate_argnums=donate, **jit_options), None
+            return plain, None
         tree = {}
 
         def flat(*flat_leaves):
@@ -89,10 +95,10 @@ def _program(fn, name, key, folder, args, donate, jit_options):
             blob = _dumps((bytes(exported.serialize()), tree["out"]))
         except Exception:  # e.g. a host callback or a custom call export cannot keep
             _write(path.with_suffix(".unsupported"), b"")
-            return jax.jit(fn, donate_argnums=donate, **jit_options), None
+            return plain, None
         out_tree = tree["out"]
         _write(path, blob)
-    return jax.jit(exported.call, donate_argnums=flat_donate, **jit_options), out_tree
+    return jax.jit(exported.call, donate_argnums=tuple(flat_donate), **jit_options), out_tree
 
 
 def _dtype(x):
