@@ -59,8 +59,10 @@ def test_the_probability_of_a_fresh_choice_is_the_mixture_epsilon_greedys():
     expected = np.asarray(exploration.epsilon_greedy_mixture_probs(Q, 0.3))[np.asarray(actions)]
     np.testing.assert_allclose(probs, expected, rtol=1e-6)
     greedy = np.asarray(actions) == 1
-    assert np.all(np.asarray(left)[np.asarray(probs) > 0.5] >= 0)
     assert 0.7 < greedy.mean() < 0.9  # 1 - 0.3 + 0.1 = 0.8
+    # an option that holds beyond this step starts w.p. 0.3 (1 - P(n = 1)), P(1) = 1 / H
+    held_on = 0.3 * (1 - 1 / np.sum(1.0 / np.arange(1, 6) ** 2))
+    assert abs(np.mean(np.asarray(left) > 0) - held_on) < 0.03
 
 
 @pytest.mark.edge
@@ -70,10 +72,9 @@ def test_a_one_step_maximum_never_holds_an_option():
     np.testing.assert_array_equal(left, 0)
 
 
-def _trainer(**agent):
+def _trainer():
     config = DQNConfig(exploration="ez_greedy", epsilon_start=1.0, epsilon_end=1.0,
-                       epsilon_schedule="constant", ez_max_duration=50, learning_starts=10**6,
-                       **agent)
+                       epsilon_schedule="constant", ez_max_duration=50, learning_starts=10**6)
     run = TrainConfig(env="CartPole-v1", num_envs=4, total_steps=4_000, eval_period=4_000,
                       num_eval_episodes=2)
     jax_native.validate(config, run)

@@ -72,9 +72,6 @@ class ApexConfig:
                 "must be a string")
         require(isinstance(self.lock_step, bool), "lock_step", self.lock_step,
                 "must be true or false")
-        require(getattr(agent_config, "exploration", None) != "ez_greedy", "exploration",
-                "ez_greedy", "is supported on the jax_native loop only (Ape-X actors use "
-                "their own fixed epsilons)")
         period = agent_config.train_period
         require(self.max_lag_steps == 0 or self.max_lag_steps >= period, "max_lag_steps",
                 self.max_lag_steps, f"must be 0 (unbounded) or >= train_period ({period}), "

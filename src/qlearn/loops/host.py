@@ -63,8 +63,8 @@ def validate(agent_config, train_config: TrainConfig, env=None) -> None:
     require(not run.diagnose_overestimation, "diagnose_overestimation", True,
             "is supported on the jax_native loop only")
     require(getattr(agent_config, "exploration", None) != "ez_greedy", "exploration",
-            "ez_greedy", "is supported on the jax_native loop only (here: --exploration "
-            "epsilon_greedy, or --loop jax_native)")
+            "ez_greedy", "is supported on the jax_native loop only (the host loop and "
+            "Ape-X, which validates with it: --exploration epsilon_greedy)")
     probe = gymnasium_vector.env_factory(run.env if env is None else env,
                                          run.repeat_action_probability)()
     try:
