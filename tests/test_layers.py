@@ -236,16 +236,19 @@ def test_making_an_env_imports_only_its_gymnax_modules():
 @pytest.mark.edge
 def test_help_and_the_configs_load_no_jax():
     # `qlearn --help` and every deep-RL command's help list the configs' fields without
-    # loading JAX (issue 18: help under a second); so do the configs themselves. The
-    # tabular commands' own help builds the env registry, which is JAX's.
+    # loading JAX (issue 18: help under a second); so do the configs themselves, and the
+    # tabular commands' help, which lists the finite MDPs' ids.
     helps = {"--help": "gridworld", "train --help": "--learning-rate-decay",
+             "tabular --help": "FrozenLake-8x8", "gridworld --help": "--slip",
              "train --algo pqn --help": "--rollout-steps",
              "train --algo qt_opt --help": "--cem-num-elites", "compare --help": "--double-q",
              "sweep --help": "--backend", "evaluate --help": "--video", "plot --help": "--metric"}
     code = ("import sys, contextlib, io\n"
             "from qlearn.cli import main\n"
             "from qlearn.agents.configs import DQNConfig, PQNConfig, QTOptConfig\n"
+            "from qlearn.tabular.td_config import GridworldConfig, TDConfig, TDRunConfig\n"
             "DQNConfig().validate(); PQNConfig().validate(); QTOptConfig().validate()\n"
+            "TDConfig().validate(); TDRunConfig().validate()\n"
             "for line, flag in %r.items():\n"
             "    out = io.StringIO()\n"
             "    with contextlib.redirect_stdout(out):\n"

@@ -31,6 +31,9 @@ BAD_TABULAR = [
     (["--learning-rate", "0"], "--learning-rate=0.0: must be in (0, 1]"),
     (["--epsilon-start", "2"], "--epsilon-start=2.0: must be in [0, 1]"),
     (["--exploration", "greedy"], "--exploration='greedy': allowed: epsilon_greedy"),
+    # ez_greedy carries an option between steps; tabular TD's policies are memoryless
+    (["--exploration", "ez_greedy"],
+     "--exploration='ez_greedy': allowed: epsilon_greedy, epsilon_greedy_mixture, boltzmann"),
     (["--step-size", "adam"], "--step-size='adam': allowed: constant, inverse_count"),
     (["--episodes", "7", "--num-evals", "3"],
      "--num-evals=3: must be an integer >= 1 that divides the budget (7 episodes)"),

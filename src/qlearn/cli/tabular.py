@@ -2,7 +2,8 @@
 
 Flags come from ``qlearn.cli.flags``: those of ``qlearn.tabular.td.TDConfig`` and
 ``TDRunConfig`` (``--episodes``, ``--seeds``, ...) for ``tabular``, of
-``qlearn.experiment.tabular_run.GridworldConfig`` (``--slip``, ...) for ``gridworld``.
+``qlearn.tabular.td_config.GridworldConfig`` (``--slip``, ...) for ``gridworld``; none of
+them, nor the env ids (``qlearn.envs.tabular_ids``), loads JAX, so help is quick.
 The handlers parse, call ``qlearn.experiment.tabular_run`` (which writes the run folder)
 and print; bad input is a ConfigError before anything is compiled or written.
 
@@ -24,35 +25,34 @@ from qlearn.errors import ConfigError, is_int
 
 def add_parsers(sub, flags: bool = True) -> None:
     """Add ``tabular`` and ``gridworld`` to the CLI's subparsers ``sub``; without
-    ``flags`` only their names and help lines (their flags' help needs the env registry,
-    which loads JAX: ``qlearn --help`` does without)."""
+    ``flags`` only their names and help lines (``qlearn --help``)."""
     tab = sub.add_parser(
         "tabular", help="tabular TD control or dynamic programming on a finite MDP")
     grid = sub.add_parser(
         "gridworld", help="the lecture's GridWorld: policy iteration, Q-learning, exploration")
     if not flags:
         return
-    from qlearn.envs import registry
-    from qlearn.experiment import tabular_run
-    from qlearn.tabular import td
+    from qlearn.envs.tabular_ids import tabular_ids
+    from qlearn.tabular import td_config as td
 
     tab.add_argument("--env", default="GridWorld-5x5", metavar="ENV",
                      help="one of "
-                          f"{', '.join(registry.tabular_ids(False))} (default: GridWorld-5x5)")
+                          f"{', '.join(tabular_ids(False))} (default: GridWorld-5x5)")
     tab.add_argument("--algo", default="q_learning", metavar="ALGO",
-                     help=f"one of {', '.join(tabular_run.ALGOS)} (default: q_learning)")
+                     help=f"one of {', '.join(td.ALGOS + td.PLANNING_ALGOS)} "
+                          "(default: q_learning)")
     add_config_flags(tab, td.TDRunConfig, types={"total_steps": int, "num_episodes": int},
                      shown_defaults={"num_episodes": "500 unless --total-steps",
                                      "num_evals": "the largest divisor of the budget <= 20"})
     add_config_flags(tab, td.TDConfig, skip=("algo",))
     tab.add_argument("--evaluation", default="exact", metavar="METHOD",
                      help="policy evaluation of policy_iteration: "
-                          f"{' or '.join(tabular_run.EVALUATIONS)} (default: exact)")
+                          f"{' or '.join(td.EVALUATIONS)} (default: exact)")
     tab.add_argument("--out", type=parse_path, default=None,
                      help="run folder (default: runs/tabular-ENV-ALGO-TIMESTAMP)")
     tab.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
-    add_config_flags(grid, tabular_run.GridworldConfig)
+    add_config_flags(grid, td.GridworldConfig)
     grid.add_argument("--out", type=parse_path, default=None,
                       help="folder for the figures (default: runs/gridworld-TIMESTAMP)")
 

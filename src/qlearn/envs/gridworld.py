@@ -17,10 +17,12 @@ Layouts can also be written as text, one string per row: "S" start, "G" goal, "#
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import numpy as np
 
+from qlearn.envs.tabular_ids import GRIDWORLD_SPECS
 from qlearn.envs.toy_text import MDP, TabularEnv
 
 ACTION_NAMES = ("up", "right", "down", "left")
@@ -136,16 +138,10 @@ def always_action(mdp: MDP, action: int) -> np.ndarray:
     return np.full(mdp.num_states, action, np.int64)
 
 
-# The registered GridWorlds (ids -> builders). The 10x10 has two wall segments, so its
-# shortest paths bend.
-GRIDWORLDS = {
-    "GridWorld-5x5": lambda: make_gridworld(5, 5, name="GridWorld-5x5"),
-    "GridWorld-5x5-Slippery": lambda: make_gridworld(5, 5, slip_prob=0.2,
-                                                     name="GridWorld-5x5-Slippery"),
-    "GridWorld-10x10": lambda: make_gridworld(
-        10, 10, walls=[(3, c) for c in range(0, 7)] + [(6, c) for c in range(3, 10)],
-        max_steps_in_episode=200, name="GridWorld-10x10"),
-}
+# The registered GridWorlds: id -> a function building its model (the ids and arguments
+# are in ``qlearn.envs.tabular_ids``, listed without loading JAX).
+GRIDWORLDS = {name: functools.partial(make_gridworld, name=name, **spec)
+              for name, spec in GRIDWORLD_SPECS.items()}
 
 
 def make_env(mdp: MDP, observation: str = "onehot") -> tuple[TabularEnv, object]:

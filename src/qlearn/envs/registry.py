@@ -8,28 +8,13 @@ from qlearn.envs import gymnax_modules
 from qlearn.envs.gridworld import GRIDWORLDS
 from qlearn.envs.probes import PROBES
 from qlearn.envs.sticky import StickyActions
-from qlearn.envs.toy_text import GYMNASIUM_IDS, TabularEnv, gymnasium_mdp
+from qlearn.envs.tabular_ids import COORDS as _COORDS, TABULAR_ALIASES, tabular_ids
+from qlearn.envs.toy_text import TabularEnv, gymnasium_mdp
 from qlearn.errors import ConfigError
 
-# Finite MDPs (qlearn.envs.gridworld, qlearn.envs.toy_text): exact model + JAX port.
-# A "-coords" suffix on a grid id gives (row, col) observations instead of one-hot.
-_COORDS = "-coords"
-
-# Gymnasium's own ids of the toy-text ports -> qlearn's id (the same model: map,
-# is_slippery=True as Gymnasium's default, time limit; see qlearn.envs.toy_text).
-TABULAR_ALIASES = {gym_id: qlearn_id for qlearn_id, (gym_id, _, _) in GYMNASIUM_IDS.items()}
 
 # gymnax environments that need data downloads or are not single-agent Markov tasks.
 _EXCLUDED = {"MNISTBandit-bsuite"}
-
-
-def tabular_ids(coords: bool = True) -> list[str]:
-    """Ids of the finite MDPs (GridWorlds, Gymnasium toy-text ports by qlearn's and by
-    Gymnasium's id, e.g. FrozenLake-4x4 and FrozenLake-v1); with ``coords``, also the
-    "-coords" variants of qlearn's grid ids."""
-    base = list(GRIDWORLDS) + list(GYMNASIUM_IDS)
-    coord_ids = [i + _COORDS for i in base if i != "Taxi"] if coords else []
-    return base + list(TABULAR_ALIASES) + coord_ids
 
 
 def make_mdp(env_id: str):

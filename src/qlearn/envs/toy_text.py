@@ -41,6 +41,7 @@ import numpy as np
 from flax import struct
 
 from qlearn.envs import gymnax_modules
+from qlearn.envs.tabular_ids import GYMNASIUM_IDS
 
 environment = gymnax_modules.environment()
 spaces = gymnax_modules.spaces()
@@ -358,15 +359,7 @@ class TabularEnv(environment.Environment):
 
 
 # ----------------------------------------------------------------------------------------
-# Gymnasium toy-text models.
-
-# qlearn id -> (Gymnasium id, make kwargs, time limit in env steps)
-GYMNASIUM_IDS = {
-    "FrozenLake-4x4": ("FrozenLake-v1", {"is_slippery": True}, 100),
-    "FrozenLake-8x8": ("FrozenLake8x8-v1", {"is_slippery": True}, 200),
-    "CliffWalking": ("CliffWalking-v1", {}, 500),
-    "Taxi": ("Taxi-v4", {}, 200),
-}
+# Gymnasium toy-text models (their ids: ``qlearn.envs.tabular_ids.GYMNASIUM_IDS``).
 
 # Gymnasium's action orders.
 _FROZEN_LAKE_ACTIONS = (("left", "down", "right", "up"), ((0, -1), (1, 0), (0, 1), (-1, 0)))

@@ -30,10 +30,10 @@ import numpy as np
 from qlearn.errors import ConfigError
 from qlearn.experiment.run_folder import RunWriter, versioned, write_config
 from qlearn.tabular import td
+from qlearn.tabular.td_config import (EVALUATIONS, PLANNING_ALGOS, GridworldConfig,
+                                       validate_gridworld)
 
-PLANNING_ALGOS = ("policy_iteration", "value_iteration")
 ALGOS = td.ALGOS + PLANNING_ALGOS
-EVALUATIONS = ("exact", "iterative")
 # metrics.csv columns of TD runs after "seed" (then "wall_s"); the names shared with DQN
 # runs (step, eval_return_mean, train_episode_return, epsilon) mean the same, so
 # `qlearn plot` overlays both. eval_return_mean here is EXACT (see td.greedy_return).
@@ -218,45 +218,6 @@ def _run_td(mdp, env_id, config, run, out: Path, progress: bool) -> TabularResul
                          num_seeds=run.num_seeds,
                          step=int(np.mean([r["step"] for r in last])),
                          optimal_return=optimal, max_q_error=error)
-
-
-@dataclass(frozen=True)
-class GridworldConfig:
-    """The lecture's GridWorld sequence (``run_gridworld``).
-
-    Attributes:
-      size: N for an N x N grid, start top-left, goal bottom-right (>= 2).
-      slip_prob: probability of slipping sideways, in [0, 1).
-      gamma: discount in [0, 1] (1 fails on the "always right" start).
-      num_episodes: Q-learning episodes per seed (>= 1).
-      num_seeds: seeds of the learning runs (>= 1).
-      epsilon: epsilon of the epsilon-greedy runs, in (0, 1].
-      learning_rate: constant step size alpha, in (0, 1].
-      seed: base seed of the learning runs.
-    """
-
-    size: int = 5
-    slip_prob: float = 0.0
-    gamma: float = 0.9
-    num_episodes: int = 200
-    num_seeds: int = 8
-    epsilon: float = 0.5
-    learning_rate: float = 0.5
-    seed: int = 0
-
-
-def validate_gridworld(config: GridworldConfig) -> None:
-    """Raises ConfigError (one line naming the field) for a bad option."""
-    checks = [("size", config.size >= 2, "must be an integer >= 2"),
-              ("slip_prob", 0.0 <= config.slip_prob < 1.0, "must be in [0, 1)"),
-              ("gamma", 0.0 <= config.gamma <= 1.0, "must be in [0, 1]"),
-              ("epsilon", 0.0 < config.epsilon <= 1.0, "must be in (0, 1]"),
-              ("learning_rate", 0.0 < config.learning_rate <= 1.0, "must be in (0, 1]"),
-              ("num_episodes", config.num_episodes >= 1, "must be an integer >= 1"),
-              ("num_seeds", config.num_seeds >= 1, "must be an integer >= 1")]
-    for field, ok, allowed in checks:
-        if not ok:
-            raise ConfigError(field, getattr(config, field), allowed)
 
 
 def run_gridworld(config: GridworldConfig, out: Path) -> str:

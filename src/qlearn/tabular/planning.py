@@ -23,8 +23,7 @@ import numpy as np
 
 from qlearn.errors import ConfigError
 from qlearn.tabular.mdp import MDP, as_probs
-
-EVALUATIONS = ("exact", "iterative")
+from qlearn.tabular.td_config import EVALUATIONS
 
 
 class PlanningError(ConfigError):

@@ -1,16 +1,22 @@
-"""The configs of tabular TD control (``qlearn.tabular.td``), each validating itself.
-Counts are in environment steps (or episodes, where a run counts episodes)."""
+"""The configs of the tabular commands, each validating itself: TD control
+(``qlearn.tabular.td``), planning and the GridWorld sequence
+(``qlearn.experiment.tabular_run``). Counts are in environment steps (or episodes, where
+a run counts episodes). Imports no JAX, so ``qlearn tabular --help`` is quick."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-from qlearn.core import exploration, schedules
-from qlearn.errors import (check_choices, check_ints, check_unit_interval, is_int, is_number,
-                           require)
+from qlearn.core.choices import MEMORYLESS_EXPLORATIONS, SCHEDULES
+from qlearn.errors import (ConfigError, check_choices, check_ints, check_unit_interval, is_int,
+                           is_number, require)
 
 ALGOS = ("q_learning", "sarsa", "expected_sarsa")
 STEP_SIZES = ("constant", "inverse_count")
+# dynamic programming on the exact model (``qlearn.tabular.planning``), and how policy
+# iteration evaluates a policy
+PLANNING_ALGOS = ("policy_iteration", "value_iteration")
+EVALUATIONS = ("exact", "iterative")
 
 
 @dataclass(frozen=True)
@@ -53,8 +59,8 @@ class TDConfig:
     def validate(self) -> None:
         """Check every field before anything is compiled; one-line ConfigError."""
         check_choices(self, {"algo": ALGOS, "step_size": STEP_SIZES,
-                             "exploration": exploration.EXPLORATIONS,
-                             "epsilon_schedule": schedules.SCHEDULES})
+                             "exploration": MEMORYLESS_EXPLORATIONS,
+                             "epsilon_schedule": SCHEDULES})
         check_unit_interval(self, ("gamma",))
         require(is_number(self.learning_rate) and 0.0 < self.learning_rate <= 1.0,
                 "learning_rate", self.learning_rate, "must be in (0, 1]")
@@ -116,3 +122,42 @@ class TDRunConfig:
 def default_num_evals(budget: int, at_most: int = 20) -> int:
     """The largest divisor of ``budget`` that is <= ``at_most`` (evaluation points)."""
     return max(d for d in range(1, min(at_most, budget) + 1) if budget % d == 0)
+
+
+@dataclass(frozen=True)
+class GridworldConfig:
+    """The lecture's GridWorld sequence (``qlearn.experiment.tabular_run.run_gridworld``).
+
+    Attributes:
+      size: N for an N x N grid, start top-left, goal bottom-right (>= 2).
+      slip_prob: probability of slipping sideways, in [0, 1).
+      gamma: discount in [0, 1] (1 fails on the "always right" start).
+      num_episodes: Q-learning episodes per seed (>= 1).
+      num_seeds: seeds of the learning runs (>= 1).
+      epsilon: epsilon of the epsilon-greedy runs, in (0, 1].
+      learning_rate: constant step size alpha, in (0, 1].
+      seed: base seed of the learning runs.
+    """
+
+    size: int = 5
+    slip_prob: float = 0.0
+    gamma: float = 0.9
+    num_episodes: int = 200
+    num_seeds: int = 8
+    epsilon: float = 0.5
+    learning_rate: float = 0.5
+    seed: int = 0
+
+
+def validate_gridworld(config: GridworldConfig) -> None:
+    """Raises ConfigError (one line naming the field) for a bad option."""
+    checks = [("size", config.size >= 2, "must be an integer >= 2"),
+              ("slip_prob", 0.0 <= config.slip_prob < 1.0, "must be in [0, 1)"),
+              ("gamma", 0.0 <= config.gamma <= 1.0, "must be in [0, 1]"),
+              ("epsilon", 0.0 < config.epsilon <= 1.0, "must be in (0, 1]"),
+              ("learning_rate", 0.0 < config.learning_rate <= 1.0, "must be in (0, 1]"),
+              ("num_episodes", config.num_episodes >= 1, "must be an integer >= 1"),
+              ("num_seeds", config.num_seeds >= 1, "must be an integer >= 1")]
+    for field, ok, allowed in checks:
+        if not ok:
+            raise ConfigError(field, getattr(config, field), allowed)
