@@ -23,6 +23,7 @@ COMMANDS = {
     "python -c pass": [sys.executable, "-c", "pass"],
     "qlearn --help": [SCRIPT, "--help"],
     "qlearn train --help": [SCRIPT, "train", "--help"],
+    "qlearn tabular --help": [SCRIPT, "tabular", "--help"],
     "import jax": [sys.executable, "-c", "import jax"],
     "import qlearn": [sys.executable, "-c", "import qlearn"],
     "import qlearn.api": [sys.executable, "-c", "import qlearn.api"],
@@ -51,7 +52,7 @@ def main() -> None:
         print(json.dumps({"command": name, "median_s": round(median[name], 3),
                           "min_s": round(min(t), 3), "repeats": len(t)}))
     print(json.dumps({
-        "help_under_1s": max(median["qlearn --help"], median["qlearn train --help"]) < 1.0,
+        "help_under_1s": max(median[name] for name in COMMANDS if name.endswith("--help")) < 1.0,
         "import_qlearn_minus_jax_s": round(median["import qlearn"] - median["import jax"], 3),
         "import_api_minus_jax_s": round(median["import qlearn.api"] - median["import jax"], 3),
         "load_avg_1min": os.getloadavg()[0]}))
