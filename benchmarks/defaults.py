@@ -58,7 +58,7 @@ ACROBOT = [
     dict(ZOO_EXPLORATION, train_period=8),
     dict(ZOO_EXPLORATION, train_period=8, hidden_sizes=(256, 256)),
     dict(ZOO_EXPLORATION, train_period=4, hidden_sizes=(256, 256),
-         learning_rate=1e-3),  # chosen: the acrobot preset
+         learning_rate=1e-3),  # the acrobot preset until candidate 12
     dict(ZOO_EXPLORATION, train_period=4, learning_rate=1e-3),
     dict(ZOO_EXPLORATION, train_period=4, target_update_period=500),
     dict(ZOO_EXPLORATION, n_step=3),
@@ -66,6 +66,11 @@ ACROBOT = [
     dict(ZOO_EXPLORATION, train_period=4, loss="huber", epsilon_end=0.01),
     dict(ZOO_EXPLORATION, train_period=4, hidden_sizes=(256, 256), learning_rate=1e-3,
          exploration="ez_greedy"),
+    # candidate 4 with the zoo's replay size (50k), or with an update per 2 env steps
+    dict(ZOO_EXPLORATION, train_period=4, hidden_sizes=(256, 256), learning_rate=1e-3,
+         buffer_size=50_000),
+    dict(ZOO_EXPLORATION, train_period=2, hidden_sizes=(256, 256),
+         learning_rate=1e-3),  # chosen: the acrobot preset since 2026-12-17
 ]
 # MountainCar-v0: qlearn's defaults with the zoo's gamma (0.98) and exploration (epsilon
 # 1 -> 0.07 over the first 20% of the 120k steps); candidate 14 (epsilon-z-greedy) is the

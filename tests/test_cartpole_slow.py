@@ -45,8 +45,8 @@ def _final_evaluations_with_the_env_preset(env_id: str, preset: str, steps: int)
 @pytest.mark.slow
 def test_acrobot_takes_its_preset_and_ends_learnt():
     # --env Acrobot-v1 takes the acrobot preset (100k env steps, 20 evaluation episodes;
-    # benchmarks/defaults.py --env Acrobot-v1: 13 of 20 seeds end >= -80, the RL Zoo's
-    # score, the lowest at -87). Three seeds vmapped; each FINAL evaluation must be >= -100
+    # benchmarks/defaults.py --env Acrobot-v1: 29 of 30 seeds end >= -80, the RL Zoo's
+    # score, the lowest at -85.3). Three seeds vmapped; each FINAL evaluation must be >= -100
     # (a random policy scores about -500, the episode cap), with a margin for the
     # seed-to-seed spread that a 3-seed test cannot judge at -80.
     ends = _final_evaluations_with_the_env_preset("Acrobot-v1", "acrobot", 100_000)

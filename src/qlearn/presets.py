@@ -122,16 +122,16 @@ PRESETS: dict[str, dict[str, dict]] = {
                       repeat_action_probability=0.1),
     },
     # Acrobot-v1 (gymnax), tuned towards the RL Zoo's DQN score (-76.6 at 100k env steps;
-    # goal >= -80 at the END of the run, 20 greedy episodes, in 8 of 10 seeds: met on one
-    # set of 10 seeds, 5 of 10 on a second; every seed ends in [-87, -72]):
+    # goal >= -80 at the END of the run, 20 greedy episodes, in 8 of 10 seeds: met on
+    # three sets of 10 seeds, 29 of 30 in all, the lowest at -85.3; docs/benchmarks.md):
     # qlearn's defaults (16 envs, LayerNorm, lr decaying to 0, Double DQN, squared loss,
     # target copy every 200 env steps) with the zoo's network (256-256) and exploration
-    # (epsilon 1 -> 0.1 over the first 12% of the run), one update per 4 env steps and
-    # lr 1e-3. Chosen by `python benchmarks/defaults.py --env Acrobot-v1` (the table is in
-    # docs/benchmarks.md).
+    # (epsilon 1 -> 0.1 over the first 12% of the run), one update per 2 env steps (the
+    # zoo: one per env step; with one per 4, 13 of 20 seeds) and lr 1e-3. Chosen by
+    # `python benchmarks/defaults.py --env Acrobot-v1`.
     "acrobot": {
         "agent": dict(hidden_sizes=(256, 256), norm="layer_norm", learning_rate=1e-3,
-                      learning_rate_decay=True, train_period=4, epsilon_decay_steps=12_000,
+                      learning_rate_decay=True, train_period=2, epsilon_decay_steps=12_000,
                       epsilon_end=0.1),
         "train": dict(total_steps=100_000, eval_period=10_000, num_eval_episodes=20),
     },
