@@ -39,8 +39,7 @@ def add_parsers(sub, flags: bool = True) -> None:
                      help="one of "
                           f"{', '.join(tabular_ids(False))} (default: GridWorld-5x5)")
     tab.add_argument("--algo", default="q_learning", metavar="ALGO",
-                     help=f"one of {', '.join(td.ALGOS + td.PLANNING_ALGOS)} "
-                          "(default: q_learning)")
+                     help=f"one of {', '.join(td.ALL_ALGOS)} (default: q_learning)")
     add_config_flags(tab, td.TDRunConfig, types={"total_steps": int, "num_episodes": int},
                      shown_defaults={"num_episodes": "500 unless --total-steps",
                                      "num_evals": "the largest divisor of the budget <= 20"})

@@ -6,9 +6,9 @@ name's meaning is documented where it is implemented (``losses``, ``schedules``,
 
 LOSSES = ("huber", "squared")
 SCHEDULES = ("constant", "linear", "exponential")
-EXPLORATIONS = ("epsilon_greedy", "epsilon_greedy_mixture", "boltzmann", "ez_greedy")
 # those whose action probabilities are a function of the state's values alone
 # (``exploration.policy_probs``); ez_greedy carries an option between steps
 MEMORYLESS_EXPLORATIONS = ("epsilon_greedy", "epsilon_greedy_mixture", "boltzmann")
+EXPLORATIONS = MEMORYLESS_EXPLORATIONS + ("ez_greedy",)
 CORRECTIONS = ("none", "importance_sampling", "tree_backup", "retrace", "peng_q_lambda",
                "watkins_q_lambda")

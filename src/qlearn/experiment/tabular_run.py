@@ -30,10 +30,9 @@ import numpy as np
 from qlearn.errors import ConfigError
 from qlearn.experiment.run_folder import RunWriter, versioned, write_config
 from qlearn.tabular import td
+from qlearn.tabular.td_config import ALL_ALGOS as ALGOS
 from qlearn.tabular.td_config import (EVALUATIONS, PLANNING_ALGOS, GridworldConfig,
                                        validate_gridworld)
-
-ALGOS = td.ALGOS + PLANNING_ALGOS
 # metrics.csv columns of TD runs after "seed" (then "wall_s"); the names shared with DQN
 # runs (step, eval_return_mean, train_episode_return, epsilon) mean the same, so
 # `qlearn plot` overlays both. eval_return_mean here is EXACT (see td.greedy_return).

@@ -16,6 +16,7 @@ STEP_SIZES = ("constant", "inverse_count")
 # dynamic programming on the exact model (``qlearn.tabular.planning``), and how policy
 # iteration evaluates a policy
 PLANNING_ALGOS = ("policy_iteration", "value_iteration")
+ALL_ALGOS = ALGOS + PLANNING_ALGOS  # what ``qlearn tabular --algo`` takes
 EVALUATIONS = ("exact", "iterative")
 
 
