@@ -30,9 +30,8 @@ import numpy as np
 from qlearn.errors import ConfigError
 from qlearn.experiment.run_folder import RunWriter, versioned, write_config
 from qlearn.tabular import td
-from qlearn.tabular.td_config import ALL_ALGOS as ALGOS
-from qlearn.tabular.td_config import (EVALUATIONS, PLANNING_ALGOS, GridworldConfig,
-                                       validate_gridworld)
+from qlearn.tabular.td_config import (ALL_ALGOS, EVALUATIONS, PLANNING_ALGOS,
+                                       GridworldConfig, validate_gridworld)
 # metrics.csv columns of TD runs after "seed" (then "wall_s"); the names shared with DQN
 # runs (step, eval_return_mean, train_episode_return, epsilon) mean the same, so
 # `qlearn plot` overlays both. eval_return_mean here is EXACT (see td.greedy_return).
@@ -89,8 +88,8 @@ def validate(env_id: str, algo: str, config: td.TDConfig, run: td.TDRunConfig,
     from qlearn.envs import registry
 
     mdp = registry.make_mdp(env_id)
-    if algo not in ALGOS:
-        raise ConfigError("algo", algo, f"allowed: {', '.join(ALGOS)}")
+    if algo not in ALL_ALGOS:
+        raise ConfigError("algo", algo, f"allowed: {', '.join(ALL_ALGOS)}")
     if evaluation not in EVALUATIONS:
         raise ConfigError("evaluation", evaluation, f"allowed: {', '.join(EVALUATIONS)}")
     td.validate(config, run)
