@@ -102,6 +102,27 @@ def test_a_function_export_cannot_keep_falls_back_to_jit(cache_dir):
 
 
 @pytest.mark.unit
+def test_shapes_are_eval_shape_read_from_the_same_program(cache_dir):
+    traces = []
+
+    def fn(x, tree):
+        traces.append(1)
+        return {"sum": x * 2.0 + tree["a"], "pair": (x.astype(jnp.int32), tree["b"] + 1)}
+
+    args = (jnp.arange(3.0), {"a": jnp.float32(0.5), "b": jnp.int32(4)})
+    expected = jax.eval_shape(fn, *args)
+    traces.clear()
+    first = program_cache.cached_jit(fn, "shapes", "k")
+    assert first.shapes(*args) == expected
+    first(*args)  # the program shapes() wrote runs: one trace in all
+    assert len(traces) == 1
+    second = program_cache.cached_jit(fn, "shapes", "k")
+    assert second.shapes(*args) == expected and len(traces) == 1  # read back: no trace
+    jax.config.update("jax_compilation_cache_dir", "")  # plain jit has shapes() too
+    assert program_cache.cached_jit(fn, "shapes", "k").shapes(*args) == expected
+
+
+@pytest.mark.unit
 def test_donated_arguments_stay_donated(cache_dir):
     def fn(state, step):
         return {"w": state["w"] + step}
@@ -139,10 +160,12 @@ def test_a_training_run_reads_its_programs_back_and_computes_the_same_bits(cache
     import qlearn
     from qlearn.loops import jax_native
 
-    traces = []
-    chunk = jax_native.JaxNativeTrainer.chunk
+    traces, init_traces = [], []
+    chunk, init = jax_native.JaxNativeTrainer.chunk, jax_native.JaxNativeTrainer.init
     monkeypatch.setattr(jax_native.JaxNativeTrainer, "chunk",
                         lambda self, *a: traces.append(1) or chunk(self, *a))
+    monkeypatch.setattr(jax_native.JaxNativeTrainer, "init",
+                        lambda self, *a: init_traces.append(1) or init(self, *a))
     options = dict(env="CartPole-v1", seeds=2, total_steps=3_072, eval_period=1_024,
                    num_eval_episodes=2, learning_starts=1_024, hidden_sizes=(32,))
 
@@ -155,11 +178,14 @@ def test_a_training_run_reads_its_programs_back_and_computes_the_same_bits(cache
     plain = run()
     jax.config.update("jax_compilation_cache_dir", str(cache_dir))
     traces.clear()
+    init_traces.clear()
     written = run()
     assert traces
+    assert len(init_traces) == 1  # the memory check's shapes and the state: one trace
     traces.clear()
+    init_traces.clear()
     read = run()
-    assert not traces  # the chunk program came from the file
+    assert not traces and not init_traces  # both programs came from their files
     assert len(list((cache_dir / program_cache.FOLDER).glob("*.bin"))) == 2  # init, chunk
     for other in (written, read):
         assert other[0] == plain[0]

@@ -117,7 +117,7 @@ class JaxNativeTrainer(interfaces.Trainer):
         self.replay_stride = header.get("num_envs", train_config.num_envs)
         self.plans = self.chunk_plans(0)
         self.num_chunks = len(self.plans)
-        self._run_chunk = None
+        self._run_chunk = self._init = None
 
     # ----- environment helpers ------------------------------------------------------
     def _reset(self, key, n):
@@ -354,11 +354,15 @@ class JaxNativeTrainer(interfaces.Trainer):
                             self.init(key, hyperparams), plans)
 
     # ----- the skeleton's Trainer interface (every seed at once) ----------------------
+    def _init_program(self):
+        if self._init is None:
+            self._init = program_cache.cached_jit(
+                jax.vmap(self.init, in_axes=(0, None)), "init", self._program_key,
+                compiler_options=skeleton.RUN_ONCE_COMPILER_OPTIONS)
+        return self._init
+
     def init_state(self, hyperparams) -> JaxNativeState:
-        init = program_cache.cached_jit(jax.vmap(self.init, in_axes=(0, None)), "init",
-                                        self._program_key,
-                                        compiler_options=skeleton.RUN_ONCE_COMPILER_OPTIONS)
-        return init(seed_keys(self.train_config), hyperparams)
+        return self._init_program()(seed_keys(self.train_config), hyperparams)
 
     def run_chunk(self, state, hyperparams, plan):
         if self._run_chunk is None:
@@ -380,9 +384,9 @@ class JaxNativeTrainer(interfaces.Trainer):
 
     def state_template(self, folder=None):
         """Shapes and dtypes of the vmapped state of every seed (nothing computed; the
-        whole state is in the checkpoint file, whatever ``folder``)."""
-        return jax.eval_shape(jax.vmap(self.init, in_axes=(0, None)),
-                              seed_keys(self.train_config), self.hyperparams)
+        whole state is in the checkpoint file, whatever ``folder``), from the program
+        ``init_state`` runs, so that asking first costs no second trace."""
+        return self._init_program().shapes(seed_keys(self.train_config), self.hyperparams)
 
     def params_template(self):
         return self.state_template().agent.params

@@ -41,32 +41,47 @@ def cached_jit(fn, name: str, key: str | None, donate_argnums=(), **jit_options)
     """``jax.jit(fn, donate_argnums=..., **jit_options)``, whose traced program is read
     from (or written to) the program cache when ``key`` is given and a compilation cache
     directory is set. ``name`` labels the file; ``key`` must determine everything ``fn``
-    closes over. Positional arguments only."""
+    closes over. Positional arguments only.
+
+    The result's ``shapes(*args)`` is ``jax.eval_shape`` of the call (shapes and dtypes of
+    the outputs, nothing computed), read from the same program: a run that asks for its
+    state's shapes before making the state traces once, or not at all when warm."""
     donate = (donate_argnums,) if isinstance(donate_argnums, int) else tuple(donate_argnums)
     folder = _folder()
     plain = jax.jit(fn, donate_argnums=donate, **jit_options)
     if key is None or folder is None:
+        plain.shapes = plain.eval_shape
         return plain
     programs = {}
 
-    def call(*args):
+    def lookup(args):
         leaves, in_tree = jax.tree.flatten(args)
         avals = tuple((np.shape(x), str(_dtype(x))) for x in leaves)
         signature = (in_tree, avals)
         if signature not in programs:
             programs[signature] = _program(fn, plain, name, key, folder, args, leaves,
                                            in_tree, donate, jit_options)
-        run, out_tree = programs[signature]
+        return leaves, programs[signature]
+
+    def call(*args):
+        leaves, (run, out_tree, _) = lookup(args)
         if out_tree is None:  # not exportable: plain jit
             return run(*args)
         return jax.tree.unflatten(out_tree, run(*leaves))
 
+    def shapes(*args):
+        _, (_, out_tree, out_shapes) = lookup(args)
+        if out_tree is None:
+            return plain.eval_shape(*args)
+        return jax.tree.unflatten(out_tree, out_shapes)
+
+    call.shapes = shapes
     return call
 
 
 def _program(fn, plain, name, key, folder, args, leaves, in_tree, donate, jit_options):
-    """(the jitted flat program, its output tree), or (``plain``, None) where the function
-    cannot be exported."""
+    """(the jitted flat program, its output tree, its flat output shapes), or (``plain``,
+    None, None) where the function cannot be exported."""
     specs = [jax.ShapeDtypeStruct(np.shape(x), _dtype(x)) for x in leaves]
     digest = hashlib.sha256(repr((name, key, str(in_tree), [(s.shape, str(s.dtype))
                                                            for s in specs],
@@ -83,7 +98,7 @@ def _program(fn, plain, name, key, folder, args, leaves, in_tree, donate, jit_op
     exported, out_tree = _read(path)
     if exported is None:
         if path.with_suffix(".unsupported").exists():
-            return plain, None
+            return plain, None, None
         tree = {}
 
         def flat(*flat_leaves):
@@ -95,10 +110,12 @@ def _program(fn, plain, name, key, folder, args, leaves, in_tree, donate, jit_op
             blob = _dumps((bytes(exported.serialize()), tree["out"]))
         except Exception:  # e.g. a host callback or a custom call export cannot keep
             _write(path.with_suffix(".unsupported"), b"")
-            return plain, None
+            return plain, None, None
         out_tree = tree["out"]
         _write(path, blob)
-    return jax.jit(exported.call, donate_argnums=tuple(flat_donate), **jit_options), out_tree
+    out_shapes = [jax.ShapeDtypeStruct(aval.shape, aval.dtype) for aval in exported.out_avals]
+    return (jax.jit(exported.call, donate_argnums=tuple(flat_donate), **jit_options),
+            out_tree, out_shapes)
 
 
 def _dtype(x):
