@@ -3,8 +3,8 @@
 ``make_trainer(agent_config, train_config)`` returns a ``JaxNativeTrainer``;
 ``trainer(key)`` runs every chunk in one ``lax.scan`` and ``jax.jit(jax.vmap(trainer))``
 trains many seeds at once. ``trainer.init`` and ``trainer.chunk`` expose the same run in
-pieces (one seed; ``run_chunk`` is the jitted, vmapped chunk of all seeds that
-``Trainer.run`` drives), so a host driver can update a progress bar, write metrics and
+pieces (one seed; ``run_chunk`` is the jitted chunk of all seeds that ``Trainer.run``
+drives, vmapped over them, or unbatched for one: ``skeleton.over_seeds``), so a host driver can update a progress bar, write metrics and
 checkpoint between chunks. The bookkeeping (chunk plan, evaluation metrics, best
 parameters, gradient-step scan) is ``qlearn.loops.skeleton``'s; what is here is where the
 gymnax envs step.
@@ -354,10 +354,13 @@ class JaxNativeTrainer(interfaces.Trainer):
                             self.init(key, hyperparams), plans)
 
     # ----- the skeleton's Trainer interface (every seed at once) ----------------------
+    def _over_seeds(self, fn, in_axes):
+        return skeleton.over_seeds(fn, self.train_config.num_seeds, in_axes)
+
     def _init_program(self):
         if self._init is None:
             self._init = program_cache.cached_jit(
-                jax.vmap(self.init, in_axes=(0, None)), "init", self._program_key,
+                self._over_seeds(self.init, (0, None)), "init", self._program_key,
                 compiler_options=skeleton.RUN_ONCE_COMPILER_OPTIONS)
         return self._init
 
@@ -367,7 +370,7 @@ class JaxNativeTrainer(interfaces.Trainer):
     def run_chunk(self, state, hyperparams, plan):
         if self._run_chunk is None:
             self._run_chunk = program_cache.cached_jit(
-                jax.vmap(self.chunk, in_axes=(0, None, None)), "chunk", self._program_key,
+                self._over_seeds(self.chunk, (0, None, None)), "chunk", self._program_key,
                 donate_argnums=0)
         start, num_iterations, evaluate = plan
         state, metrics = self._run_chunk(
@@ -380,7 +383,7 @@ class JaxNativeTrainer(interfaces.Trainer):
 
     def evaluate_params(self, params, seed: int):
         keys = jax.random.split(jax.random.PRNGKey(seed), self.train_config.num_seeds)
-        return jax.device_get(jax.jit(jax.vmap(self.evaluate))(params, keys))
+        return jax.device_get(jax.jit(self._over_seeds(self.evaluate, (0, 0)))(params, keys))
 
     def state_template(self, folder=None):
         """Shapes and dtypes of the vmapped state of every seed (nothing computed; the

@@ -63,6 +63,25 @@ class IterationSizes:
     updates_per_iteration: int
 
 
+def over_seeds(fn: Callable, num_seeds: int, in_axes: tuple) -> Callable:
+    """``jax.vmap(fn, in_axes)`` over the leading seed axis (``in_axes``: 0 or None per
+    positional argument). With one seed, ``fn`` itself on the arguments without their
+    seed axis, the axis put back on every output: the same values and layout, but an
+    unbatched program, which XLA's CPU backend runs faster (a 256-256 LayerNorm MLP's
+    update: 0.79 ms against 1.26 ms vmapped over one seed, 2026-12-18). The two differ
+    in floating-point rounding, so a one-seed run is not bit-identical to seed 0 of a
+    vmapped run (it never was to the same seed of another ``num_seeds``)."""
+    if num_seeds != 1:
+        return jax.vmap(fn, in_axes=in_axes)
+
+    def one(*args):
+        args = [jax.tree.map(lambda x: x[0], arg) if axis == 0 else arg
+                for arg, axis in zip(args, in_axes, strict=True)]
+        return jax.tree.map(lambda x: x[None], fn(*args))
+
+    return one
+
+
 def iteration_sizes(agent_config, num_envs: int) -> IterationSizes:
     """The iteration of an agent config collecting with ``num_envs`` envs: for replay
     agents as above; for on-policy ones (PQN) one rollout of ``rollout_steps`` vector
