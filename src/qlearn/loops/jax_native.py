@@ -4,8 +4,8 @@
 ``trainer(key)`` runs every chunk in one ``lax.scan`` and ``jax.jit(jax.vmap(trainer))``
 trains many seeds at once. ``trainer.init`` and ``trainer.chunk`` expose the same run in
 pieces (one seed; ``run_chunk`` is the jitted chunk of all seeds that ``Trainer.run``
-drives, vmapped over them, or unbatched for one: ``skeleton.over_seeds``), so a host driver can update a progress bar, write metrics and
-checkpoint between chunks. The bookkeeping (chunk plan, evaluation metrics, best
+drives, vmapped over them, or unbatched for one: ``skeleton.over_seeds``), so a host
+driver can update a progress bar, write metrics and checkpoint between chunks. The bookkeeping (chunk plan, evaluation metrics, best
 parameters, gradient-step scan) is ``qlearn.loops.skeleton``'s; what is here is where the
 gymnax envs step.
 
