@@ -5,9 +5,9 @@
 trains many seeds at once. ``trainer.init`` and ``trainer.chunk`` expose the same run in
 pieces (one seed; ``run_chunk`` is the jitted chunk of all seeds that ``Trainer.run``
 drives, vmapped over them, or unbatched for one: ``skeleton.over_seeds``), so a host
-driver can update a progress bar, write metrics and checkpoint between chunks. The bookkeeping (chunk plan, evaluation metrics, best
-parameters, gradient-step scan) is ``qlearn.loops.skeleton``'s; what is here is where the
-gymnax envs step.
+driver can update a progress bar, write metrics and checkpoint between chunks. The
+bookkeeping (chunk plan, evaluation metrics, best parameters, gradient-step scan) is
+``qlearn.loops.skeleton``'s; what is here is where the gymnax envs step.
 
 Structure of one iteration (``num_envs * collect_steps`` env steps):
   collect ``collect_steps`` vectorised steps with the exploration policy -> replay add ->
