@@ -443,9 +443,11 @@ def test_actors_free_of_the_learner_run_past_several_chunks(local_ray):
     assert final >= train.total_steps
     assert final == trainer.final_report["accepted_steps"]
     assert trainer._due(final) - 4 < trainer.learner_updates <= trainer._due(final)
-    # The actor pulled parameters the learner published after its start.
+    # The actor sent every counted step. (Whether it pulled parameters the learner
+    # published after its start depends on scheduling here: a free actor on a fast CPU
+    # finished all 3,000 steps first in CI on 2026-12-18. The lock-step test checks it.)
     (actor,) = trainer.final_report["actors"]
-    assert actor["params_version"] > 0 and actor["sent_steps"] >= final
+    assert actor["sent_steps"] >= final
 
 
 @pytest.mark.edge
