@@ -62,3 +62,24 @@ def test_a_one_seed_run_keeps_the_seed_axis_and_learns_the_same_way():
     [first] = [row for row in two.metrics if row["seed"] == 0 and row["step"] == 1_024]
     assert one.metrics[0]["step"] == 1_024
     assert one.metrics[0]["eval_return_mean"] == first["eval_return_mean"]
+
+
+@pytest.mark.unit
+@pytest.mark.parametrize("env,preset", [("MountainCar-v0", "mountaincar"),
+                                        ("CartPole-v1", "")])
+def test_the_chunk_returns_the_types_it_takes_so_it_compiles_once(env, preset):
+    # gymnax's MountainCar resets its velocity to a Python float: a weakly typed leaf in
+    # the fresh state made the chunk program compile twice (4-5 s each on this CPU)
+    from qlearn.experiment.configs import make_configs
+    from qlearn.loops import jax_native
+
+    agent, train = make_configs(env=env, preset=preset or None, total_steps=4_096,
+                                eval_period=2_048)
+    trainer = jax_native.make_trainer(agent, train)
+    key, hyper = jax.random.PRNGKey(0), trainer.hyperparams
+    state = jax.eval_shape(trainer.init, key, hyper)
+    plan = (jnp.int32(0), jnp.int32(1), jnp.bool_(False))
+    after, _ = jax.eval_shape(trainer.chunk, state, hyper, plan)
+    types = lambda tree: jax.tree.map(lambda x: (x.shape, x.dtype, x.weak_type), tree)
+    assert types(after) == types(state)
+    assert not any(x.weak_type for x in jax.tree.leaves(state))

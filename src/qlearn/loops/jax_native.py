@@ -171,12 +171,16 @@ class JaxNativeTrainer(interfaces.Trainer):
                 buffer = uniform.init(example, self.agent_config.buffer_size)
             heldout_obs = self._collect_heldout(heldout_key)
         no_option = jnp.zeros((self.train_config.num_envs,), jnp.int32)
-        return JaxNativeState(
+        state = JaxNativeState(
             agent=agent_state, buffer=buffer, env_state=env_state, obs=obs, key=key,
             step=jnp.zeros((), jnp.int32),
             episode_return=jnp.zeros((self.train_config.num_envs,), jnp.float32),
             book=skeleton.new_bookkeeping(agent_state.params, heldout_obs),
             option=(no_option, no_option) if self._ez_greedy else None)
+        # no weakly typed leaf (gymnax resets each env's time, and MountainCar's velocity,
+        # to Python numbers): a chunk returns MountainCar's velocity strongly typed, and a
+        # weak leaf in the first chunk's input made the chunk program compile twice
+        return jax.tree.map(lambda x: jnp.asarray(x, x.dtype), state)
 
     def env_step(self, hyperparams, state: JaxNativeState):
         """One step of every env with the exploration policy: (state with the envs,
