@@ -70,7 +70,8 @@ def over_seeds(fn: Callable, num_seeds: int, in_axes: tuple) -> Callable:
     unbatched program, which XLA's CPU backend runs faster (a 256-256 LayerNorm MLP's
     update: 0.79 ms against 1.26 ms vmapped over one seed, 2026-12-18). The two differ
     in floating-point rounding, so a one-seed run is not bit-identical to seed 0 of a
-    vmapped run (it never was to the same seed of another ``num_seeds``)."""
+    vmapped run; nor was it when vmapped over one seed (checked 2026-12-18, CartPole,
+    4k steps), while vmapped runs of 2 and 3 seeds agree on seed 0 bit for bit."""
     if num_seeds != 1:
         return jax.vmap(fn, in_axes=in_axes)
 
