@@ -8,7 +8,9 @@ fresh process each), 20 greedy evaluation episodes every ``eval_period`` steps. 
 candidate is judged on the END of the run, as issue 15 asks: how many seeds' final
 evaluation reaches the goal (CartPole: >= 475 in 19 of 20 seeds, and the last five
 evaluations averaging >= 450 in 18 of 20; Acrobot-v1: >= -80, the RL Zoo's score, in 8
-of 10 seeds; MountainCar-v0: >= -110 in 8 of 10).
+of 10 seeds; MountainCar-v0: >= -110 in 8 of 10). Each line also gives, per seed, the
+first evaluation's step at which the goal was reached (``first_reached_step``, None if
+never): how soon a candidate gets there, which the time to solve depends on.
 
     python benchmarks/defaults.py                        # CartPole, every candidate
     python benchmarks/defaults.py --only 0,5             # some of them (indices)
@@ -25,10 +27,13 @@ import sys
 import time
 
 # CartPole-v1: the defaults before its sweep (lr 1e-2 constant, no norm, target copy every
-# 400 env steps; squared loss, buffer 20k, one update per 16 env steps, 16 envs as today);
-# each candidate changes some of them.
+# 400 env steps, epsilon 1 -> 0.05 over 40k env steps, learning from 2,048; squared loss,
+# buffer 20k, one update per 16 env steps, 16 envs as today); each candidate changes some
+# of them.
 BEFORE = dict(learning_rate=1e-2, learning_rate_decay=False, norm="none",
-              target_update_period=400)
+              target_update_period=400, epsilon_decay_steps=40_000, learning_starts=2_048)
+DEFAULTS = dict(BEFORE, learning_rate_decay=True, norm="layer_norm", learning_rate=5e-3,
+                target_update_period=200)  # candidate 10: the defaults in sessions 4-13
 CARTPOLE = [
     dict(BEFORE),
     dict(BEFORE, loss="huber"),
@@ -45,13 +50,23 @@ CARTPOLE = [
     dict(BEFORE, learning_rate_decay=True, norm="layer_norm", learning_rate=5e-3,
          buffer_size=10_000),
     dict(BEFORE, learning_rate_decay=True, norm="layer_norm", learning_rate=5e-3,
-         target_update_period=200),  # chosen: the defaults since this sweep
+         target_update_period=200),  # chosen then: the defaults in sessions 4-13
     dict(BEFORE, learning_rate_decay=True, norm="layer_norm", learning_rate=5e-3,
          buffer_size=10_000, target_update_period=200),
+    # the defaults with shorter exploration and/or more updates: solved in fewer steps?
+    dict(DEFAULTS, epsilon_decay_steps=20_000),
+    dict(DEFAULTS, train_period=8),
+    dict(DEFAULTS, train_period=8, epsilon_decay_steps=20_000),
+    dict(DEFAULTS, epsilon_decay_steps=20_000, learning_starts=1_000),
+    dict(DEFAULTS, train_period=8, epsilon_decay_steps=20_000, learning_rate=2.5e-3),
+    dict(DEFAULTS, epsilon_decay_steps=10_000),
+    dict(DEFAULTS, epsilon_decay_steps=5_000),
+    dict(DEFAULTS, epsilon_decay_steps=10_000, learning_starts=1_000),  # the defaults now
 ]
 # Acrobot-v1: qlearn's defaults with the RL Zoo's exploration (epsilon 1 -> 0.1 over the
 # first 12% of the 100k steps); the zoo's network is 256-256.
-ZOO_EXPLORATION = dict(epsilon_decay_steps=12_000, epsilon_end=0.1)
+# Learning starts at 2,048 env steps, the defaults' value when these sweeps ran.
+ZOO_EXPLORATION = dict(epsilon_decay_steps=12_000, epsilon_end=0.1, learning_starts=2_048)
 ACROBOT = [
     dict(ZOO_EXPLORATION),
     dict(ZOO_EXPLORATION, train_period=4),
@@ -71,11 +86,17 @@ ACROBOT = [
          buffer_size=50_000),
     dict(ZOO_EXPLORATION, train_period=2, hidden_sizes=(256, 256),
          learning_rate=1e-3),  # chosen: the acrobot preset since 2026-12-17
+    # cheaper updates, for the time to the zoo's score (issue 15, item 4)
+    dict(ZOO_EXPLORATION, train_period=2, hidden_sizes=(128, 128), learning_rate=1e-3),
+    dict(ZOO_EXPLORATION, train_period=2, learning_rate=1e-3),
+    dict(ZOO_EXPLORATION, train_period=1, hidden_sizes=(64, 64), learning_rate=1e-3),
+    dict(ZOO_EXPLORATION, train_period=1, hidden_sizes=(128, 128), learning_rate=1e-3),
 ]
 # MountainCar-v0: qlearn's defaults with the zoo's gamma (0.98) and exploration (epsilon
 # 1 -> 0.07 over the first 20% of the 120k steps); candidate 14 (epsilon-z-greedy) is the
 # mountaincar preset, 10 of 10 on each of three seed sets (docs/benchmarks.md).
-ZOO_MOUNTAINCAR = dict(gamma=0.98, epsilon_decay_steps=24_000, epsilon_end=0.07)
+ZOO_MOUNTAINCAR = dict(gamma=0.98, epsilon_decay_steps=24_000, epsilon_end=0.07,
+                       learning_starts=2_048)
 MOUNTAINCAR = [
     dict(ZOO_MOUNTAINCAR),
     dict(ZOO_MOUNTAINCAR, train_period=4),
@@ -114,16 +135,19 @@ def judge(metrics: list[dict], goal: float, last5_goal) -> dict:
     """Per seed: the final evaluation and the mean of the last five; counts over seeds."""
     import numpy as np
 
-    final, last5 = [], []
+    final, last5, first = [], [], []
     for seed in sorted({row["seed"] for row in metrics}):
-        evals = [row["eval_return_mean"] for row in metrics
-                 if row["seed"] == seed and row["eval_return_mean"] == row["eval_return_mean"]]
+        rows = [row for row in metrics
+                if row["seed"] == seed and row["eval_return_mean"] == row["eval_return_mean"]]
+        evals = [row["eval_return_mean"] for row in rows]
         final.append(evals[-1])
         last5.append(float(np.mean(evals[-5:])))
+        first.append(next((row["step"] for row in rows if row["eval_return_mean"] >= goal),
+                          None))
     final, last5 = np.asarray(final), np.asarray(last5)
     out = dict(final_reached=int((final >= goal).sum()), seeds=len(final),
                final_median=float(np.median(final)), final_min=float(final.min()),
-               final=[round(float(x), 1) for x in final])
+               final=[round(float(x), 1) for x in final], first_reached_step=first)
     if last5_goal is not None:
         out.update(last5_reached=int((last5 >= last5_goal).sum()), last5_min=float(last5.min()))
     return out

@@ -305,7 +305,8 @@ def test_all_parts_vmapped_seeds_differ_and_resume_is_exact(tmp_path):
 @pytest.mark.learning
 @pytest.mark.slow
 def test_all_parts_learn_cartpole():
-    config = DQNConfig(**ALL_PARTS)
+    # learning from 2,048 env steps, as the defaults did when this was measured
+    config = DQNConfig(learning_starts=2_048, **ALL_PARTS)
     result = qlearn.train(config, env="CartPole-v1", seeds=2, total_steps=50_000,
                           eval_period=10_000, num_eval_episodes=10)
     final = [row["eval_return_mean"] for row in result.metrics if row["step"] >= 50_000]

@@ -128,11 +128,12 @@ PRESETS: dict[str, dict[str, dict]] = {
     # target copy every 200 env steps) with the zoo's network (256-256) and exploration
     # (epsilon 1 -> 0.1 over the first 12% of the run), one update per 2 env steps (the
     # zoo: one per env step; with one per 4, 13 of 20 seeds) and lr 1e-3. Chosen by
-    # `python benchmarks/defaults.py --env Acrobot-v1`.
+    # `python benchmarks/defaults.py --env Acrobot-v1`, when the defaults started learning
+    # at 2,048 env steps (kept here: the defaults start at 1,000 since session 14).
     "acrobot": {
         "agent": dict(hidden_sizes=(256, 256), norm="layer_norm", learning_rate=1e-3,
                       learning_rate_decay=True, train_period=2, epsilon_decay_steps=12_000,
-                      epsilon_end=0.1),
+                      epsilon_end=0.1, learning_starts=2_048),
         "train": dict(total_steps=100_000, eval_period=10_000, num_eval_episodes=20),
     },
     # LunarLander-v3 (Gymnasium, host loop; needs the box2d extra), towards the RL Zoo's
@@ -166,11 +167,13 @@ PRESETS: dict[str, dict[str, dict]] = {
     # epsilon-z-greedy: each random choice is an action held for a zeta(2) number of
     # steps, so a random push can last long enough to climb (with plain epsilon-greedy,
     # 21 of 30 seeds; the others never reached the flag and ended at -200). Chosen by
-    # `python benchmarks/defaults.py --env MountainCar-v0`.
+    # `python benchmarks/defaults.py --env MountainCar-v0` (learning from 2,048 env steps,
+    # the defaults' value then).
     "mountaincar": {
         "agent": dict(norm="layer_norm", learning_rate_decay=True, gamma=0.98, n_step=5,
                       train_period=4, epsilon_start=0.3, epsilon_end=0.07,
-                      epsilon_decay_steps=24_000, exploration="ez_greedy"),
+                      epsilon_decay_steps=24_000, exploration="ez_greedy",
+                      learning_starts=2_048),
         "train": dict(total_steps=120_000, eval_period=10_000, num_eval_episodes=20),
     },
 }

@@ -111,7 +111,7 @@ class DQNConfig:
     gamma: float = 0.99
     batch_size: int = 128
     buffer_size: int = 20_000
-    learning_starts: int = 2_048
+    learning_starts: int = 1_000
     train_period: int = 16
     num_gradient_steps: int = 1
     target_update_period: int = 200
@@ -122,7 +122,7 @@ class DQNConfig:
     exploration: str = "epsilon_greedy"
     epsilon_start: float = 1.0
     epsilon_end: float = 0.05
-    epsilon_decay_steps: int = 40_000
+    epsilon_decay_steps: int = 10_000
     epsilon_schedule: str = "linear"
     temperature: float = 1.0
     ez_exponent: float = 2.0
