@@ -49,10 +49,8 @@ CARTPOLE = [
          train_period=8),
     dict(BEFORE, learning_rate_decay=True, norm="layer_norm", learning_rate=5e-3,
          buffer_size=10_000),
-    dict(BEFORE, learning_rate_decay=True, norm="layer_norm", learning_rate=5e-3,
-         target_update_period=200),  # chosen then: the defaults in sessions 4-13
-    dict(BEFORE, learning_rate_decay=True, norm="layer_norm", learning_rate=5e-3,
-         buffer_size=10_000, target_update_period=200),
+    dict(DEFAULTS),  # chosen then: the defaults in sessions 4-13
+    dict(DEFAULTS, buffer_size=10_000),
     # the defaults with shorter exploration and/or more updates: solved in fewer steps?
     dict(DEFAULTS, epsilon_decay_steps=20_000),
     dict(DEFAULTS, train_period=8),

@@ -16,8 +16,8 @@ SOLVED = 475.0
 @pytest.mark.slow
 def test_the_defaults_end_solved():
     # The defaults (100k env steps; benchmarks/defaults.py chose them: 20, 19 and 19 of
-    # 20 seeds end >= 475 on three seed sets), three seeds vmapped in one program; each seed's FINAL greedy evaluation
-    # (20 episodes) must be >= 475.
+    # 20 seeds end >= 475 on three seed sets), three seeds vmapped in one program; each
+    # seed's FINAL greedy evaluation (20 episodes) must be >= 475.
     result = qlearn.train(env="CartPole-v1", seeds=3, out=None)
     final = defaultdict(list)
     for row in result.metrics:
