@@ -2,6 +2,7 @@
 
 import pickle
 import sys
+import threading
 import types
 
 import jax
@@ -135,6 +136,57 @@ def test_donated_arguments_stay_donated(cache_dir):
         assert state["w"].is_deleted()
 
 
+@pytest.fixture
+def backend_compiles():
+    """(program, thread) of each XLA compile during the test (JAX's backend-compile
+    events)."""
+    seen = []
+
+    def listener(event, duration, **kwargs):
+        if event == "/jax/core/compile/backend_compile_duration":
+            seen.append((kwargs.get("fun_name", "?"), threading.current_thread().name))
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    yield seen
+    jax.monitoring.unregister_event_duration_listener(listener)
+
+
+@pytest.mark.parametrize("folder", [True, False], ids=["program cache", "plain jit"])
+@pytest.mark.unit
+def test_a_program_compiled_ahead_from_shapes_is_not_compiled_again(cache_dir, folder,
+                                                                     backend_compiles):
+    if not folder:
+        jax.config.update("jax_compilation_cache_dir", "")
+    traces = []
+
+    def fn(state, rate, plan):
+        traces.append(1)
+        return {"w": state["w"] * rate + plan[0]}, plan[1] + 1
+
+    # as a loop's chunk meets them: a state committed to the device (the init program's
+    # output is), floats and a plan made on the host (not committed), the state donated
+    state = jax.device_put({"w": jnp.ones(4)}, jax.devices()[0])
+    rate, plan = jnp.float32(0.5), (jnp.float32(1), jnp.int32(3))
+    program = program_cache.cached_jit(fn, "ahead", "k", donate_argnums=0)
+    backend_compiles.clear()
+    program.compile_ahead(jax.eval_shape(lambda: state), rate, plan)
+    out, count = program(state, rate, plan)
+    ours = [thread for name, thread in backend_compiles if name in ("jit(fn)", "jit(call)")]
+    assert len(ours) == 1 and ours[0].startswith("qlearn-compile")  # once, ahead
+    assert len(traces) == 1
+    np.testing.assert_array_equal(out["w"], 1.5)
+    assert count == 4 and state["w"].is_deleted()
+
+
+@pytest.mark.edge
+def test_a_failed_compile_ahead_leaves_the_error_to_the_call(cache_dir):
+    program = program_cache.cached_jit(lambda x: x.reshape(2, 3), "bad", "k")
+    program.compile_ahead(jax.ShapeDtypeStruct((4,), jnp.float32))  # cannot reshape
+    np.testing.assert_array_equal(program(jnp.zeros(6)), np.zeros((2, 3)))
+    with pytest.raises(TypeError, match="reshape"):
+        program(jnp.zeros(4))
+
+
 @struct.dataclass
 class _Held:
     value: jax.Array
@@ -155,8 +207,8 @@ def test_a_tree_class_is_named_by_its_loaded_module_without_importing_it(monkeyp
 
 
 @pytest.mark.unit
-def test_a_training_run_reads_its_programs_back_and_computes_the_same_bits(cache_dir,
-                                                                          monkeypatch):
+def test_a_training_run_reads_its_programs_back_and_computes_the_same_bits(
+        cache_dir, monkeypatch, backend_compiles):
     import qlearn
     from qlearn.loops import jax_native
 
@@ -179,9 +231,13 @@ def test_a_training_run_reads_its_programs_back_and_computes_the_same_bits(cache
     jax.config.update("jax_compilation_cache_dir", str(cache_dir))
     traces.clear()
     init_traces.clear()
+    backend_compiles.clear()
     written = run()
     assert traces
     assert len(init_traces) == 1  # the memory check's shapes and the state: one trace
+    # init and chunk, each compiled once, on the background threads (compile_ahead)
+    ours = [thread for name, thread in backend_compiles if name == "jit(call)"]
+    assert len(ours) == 2 and all(t.startswith("qlearn-compile") for t in ours)
     traces.clear()
     init_traces.clear()
     read = run()

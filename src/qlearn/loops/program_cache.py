@@ -15,10 +15,15 @@ gymnax and Gymnasium, JAX's configuration, the backend and XLA_FLAGS. The stored
 is the one ``jax.jit`` would run (the first run runs it too), so a run computes the same
 bits whether it traced or read its program. Without a compilation cache directory, with
 no key, or where JAX cannot export the function, ``cached_jit`` is plain ``jax.jit``.
+
+``compile_ahead`` traces and compiles a program on a background thread from the shapes of
+its arguments, so that a loop can compile its chunk while its init compiles and runs:
+XLA releases the GIL while it compiles, and tracing is Python on the other core.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import functools
 import hashlib
 import importlib
@@ -28,6 +33,7 @@ import os
 import pickle
 import sys
 import tempfile
+import threading
 from pathlib import Path
 
 import jax
@@ -45,44 +51,81 @@ def cached_jit(fn, name: str, key: str | None, donate_argnums=(), **jit_options)
 
     The result's ``shapes(*args)`` is ``jax.eval_shape`` of the call (shapes and dtypes of
     the outputs, nothing computed), read from the same program: a run that asks for its
-    state's shapes before making the state traces once, or not at all when warm."""
+    state's shapes before making the state traces once, or not at all when warm. Its
+    ``compile_ahead(*args)`` starts the trace and compile in the background (see above)."""
     donate = (donate_argnums,) if isinstance(donate_argnums, int) else tuple(donate_argnums)
+    # every argument placed on the one device: the loop's state is committed to it (the
+    # output of a program), its floats and plans are not, and a program compiled ahead
+    # from shapes alone must meet the call's placement to be found again
+    jit_options = {"in_shardings": _one_device(), **jit_options}
     folder = _folder()
     plain = jax.jit(fn, donate_argnums=donate, **jit_options)
-    if key is None or folder is None:
-        plain.shapes = plain.eval_shape
-        return plain
-    programs = {}
+    programs, ahead, lock = {}, [], threading.Lock()
 
     def lookup(args):
         leaves, in_tree = jax.tree.flatten(args)
         avals = tuple((np.shape(x), str(_dtype(x))) for x in leaves)
         signature = (in_tree, avals)
-        if signature not in programs:
-            programs[signature] = _program(fn, plain, name, key, folder, args, leaves,
-                                           in_tree, donate, jit_options)
+        with lock:  # one trace per signature, whichever thread asks first
+            if signature not in programs:
+                programs[signature] = _program(fn, plain, name, key, folder, args, leaves,
+                                               in_tree, donate, jit_options)
         return leaves, programs[signature]
 
+    def exported(args):
+        """(the jitted flat program, its output tree, its flat output shapes, the flat
+        arguments), or (``plain``, None, None, ``args``) where nothing is exported."""
+        if key is None or folder is None:
+            return plain, None, None, args
+        leaves, program = lookup(args)
+        return (*program, leaves if program[1] is not None else args)
+
+    def settle():
+        """Wait for a compile ``compile_ahead`` started; one that failed is left to the
+        call itself, which then meets the error in the caller's thread."""
+        while ahead:
+            try:
+                ahead.pop().result()
+            except Exception:  # noqa: BLE001 - the call below repeats the work and raises
+                pass
+
     def call(*args):
-        leaves, (run, out_tree, _) = lookup(args)
-        if out_tree is None:  # not exportable: plain jit
-            return run(*args)
-        return jax.tree.unflatten(out_tree, run(*leaves))
+        settle()
+        run, out_tree, _, flat = exported(args)
+        out = run(*flat)
+        return out if out_tree is None else jax.tree.unflatten(out_tree, out)
 
     def shapes(*args):
-        _, (_, out_tree, out_shapes) = lookup(args)
+        _, out_tree, out_shapes, _ = exported(args)
         if out_tree is None:
             return plain.eval_shape(*args)
         return jax.tree.unflatten(out_tree, out_shapes)
 
-    call.shapes = shapes
+    def compile_ahead(*args):
+        """Trace and compile for arguments shaped like ``args`` (arrays or
+        ``jax.ShapeDtypeStruct``s) on a background thread; the first call with such
+        arguments waits for it and then finds the executable in JAX's caches."""
+        def work():
+            run, _, _, flat = exported(args)
+            run.lower(*jax.tree.map(_weak_spec, flat)).compile()
+
+        settle()
+        ahead.append(_background().submit(work))
+
+    call.shapes, call.compile_ahead = shapes, compile_ahead
     return call
+
+
+@functools.lru_cache(maxsize=1)
+def _background() -> concurrent.futures.ThreadPoolExecutor:
+    return concurrent.futures.ThreadPoolExecutor(max_workers=2,
+                                                 thread_name_prefix="qlearn-compile")
 
 
 def _program(fn, plain, name, key, folder, args, leaves, in_tree, donate, jit_options):
     """(the jitted flat program, its output tree, its flat output shapes), or (``plain``,
     None, None) where the function cannot be exported."""
-    specs = [jax.ShapeDtypeStruct(np.shape(x), _dtype(x)) for x in leaves]
+    specs = [_spec(x) for x in leaves]
     digest = hashlib.sha256(repr((name, key, str(in_tree), [(s.shape, str(s.dtype))
                                                            for s in specs],
                                   donate, sorted(jit_options.items()), _environment()))
@@ -116,6 +159,23 @@ def _program(fn, plain, name, key, folder, args, leaves, in_tree, donate, jit_op
     out_shapes = [jax.ShapeDtypeStruct(aval.shape, aval.dtype) for aval in exported.out_avals]
     return (jax.jit(exported.call, donate_argnums=tuple(flat_donate), **jit_options),
             out_tree, out_shapes)
+
+
+def _spec(x) -> jax.ShapeDtypeStruct:
+    return jax.ShapeDtypeStruct(np.shape(x), _dtype(x))
+
+
+def _weak_spec(x) -> jax.ShapeDtypeStruct:
+    """``_spec`` keeping a weakly typed argument weak, as the call that follows sees it."""
+    return jax.ShapeDtypeStruct(np.shape(x), _dtype(x),
+                                weak_type=bool(getattr(x, "weak_type", False)))
+
+
+def _one_device() -> jax.sharding.SingleDeviceSharding:
+    device = jax.config.jax_default_device  # a device, a platform's name, or None
+    if isinstance(device, str):
+        device = jax.devices(device)[0]
+    return jax.sharding.SingleDeviceSharding(device or jax.devices()[0])
 
 
 def _dtype(x):
