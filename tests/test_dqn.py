@@ -10,6 +10,7 @@ import pytest
 
 import qlearn
 from qlearn.agents.dqn import DQN, DQNConfig, hyperparams
+from qlearn.loops import skeleton
 from qlearn.loops.jax_native import TrainConfig, make_trainer, seed_keys
 from qlearn.replay.uniform import Transition, Window
 
@@ -119,6 +120,26 @@ def test_vmapped_seeds_give_different_parameters_and_returns():
     # the runner keeps each seed's best evaluation and its parameters
     np.testing.assert_allclose(runner.book.best_eval_return,
                                np.max(metrics["eval_return_mean"], axis=1))
+
+
+@pytest.mark.unit
+def test_the_init_program_splits_each_seeds_key_from_the_base_seed():
+    # init_state passes the base seed and splits PRNGKey(seed) inside the program; the
+    # state must be the init of each of seed_keys' keys, bit for bit (compiled alike:
+    # the backend's optimisation level moves the held-out states' last bits)
+    agent_config = DQNConfig(hidden_sizes=(8,), buffer_size=256)
+    train_config = TrainConfig(env="CartPole-v1", total_steps=1_000, eval_period=1_000,
+                               num_seeds=3, seed=12345, num_heldout_states=4)
+    trainer = make_trainer(agent_config, train_config)
+    hp = hyperparams(agent_config)
+    state = trainer.init_state(hp)
+    expected = jax.jit(jax.vmap(trainer.init, in_axes=(0, None)),
+                       compiler_options=skeleton.RUN_ONCE_COMPILER_OPTIONS)(
+        seed_keys(train_config), hp)
+    assert jax.tree.structure(state) == jax.tree.structure(expected)
+    for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(expected)):
+        assert a.dtype == b.dtype and np.array_equal(a, b)
+    assert not np.array_equal(state.key[0], state.key[1])
 
 
 @pytest.mark.edge

@@ -11,6 +11,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 def float_fields(config_class) -> tuple[str, ...]:
@@ -19,6 +20,7 @@ def float_fields(config_class) -> tuple[str, ...]:
 
 
 def traced_floats(config) -> dict[str, jax.Array]:
-    """{name: float32 scalar} for every float field of the dataclass instance ``config``."""
-    return {name: jnp.asarray(getattr(config, name), jnp.float32)
+    """{name: float32 scalar} for every float field of the dataclass instance ``config``
+    (rounded by NumPy and then placed on the device: no eager conversion compiles)."""
+    return {name: jnp.asarray(np.float32(getattr(config, name)))
             for name in float_fields(type(config))}

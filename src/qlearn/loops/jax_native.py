@@ -23,6 +23,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from qlearn.agents.registry import build_agent
@@ -362,10 +363,13 @@ class JaxNativeTrainer(interfaces.Trainer):
         return skeleton.over_seeds(fn, self.train_config.num_seeds, in_axes)
 
     def _init_program(self):
+        """The init of every seed, from the base seed (an int32 scalar): the seeds' keys
+        are split inside the program, not by eager ops that would compile on their own."""
         if self._init is None:
+            num_seeds, init = self.train_config.num_seeds, self._over_seeds(self.init, (0, None))
             self._init = program_cache.cached_jit(
-                self._over_seeds(self.init, (0, None)), "init", self._program_key,
-                compiler_options=skeleton.RUN_ONCE_COMPILER_OPTIONS)
+                lambda seed, hyperparams: init(seeding.seed_keys(seed, num_seeds), hyperparams),
+                "init", self._program_key, compiler_options=skeleton.RUN_ONCE_COMPILER_OPTIONS)
         return self._init
 
     def _chunk_program(self):
@@ -380,16 +384,17 @@ class JaxNativeTrainer(interfaces.Trainer):
         (``program_cache``'s ``compile_ahead``), the chunk's trace beside the init's
         compile: on this project's 2-core CPU the default CartPole run's first chunk
         starts about 0.7 s sooner when nothing is cached."""
-        keys, init = seed_keys(self.train_config), self._init_program()
-        init.compile_ahead(keys, hyperparams)
-        self._chunk_program().compile_ahead(init.shapes(keys, hyperparams), hyperparams,
+        seed, init = np.int32(self.train_config.seed), self._init_program()
+        init.compile_ahead(seed, hyperparams)
+        self._chunk_program().compile_ahead(init.shapes(seed, hyperparams), hyperparams,
                                             self._plan_arrays((0, 1, True)))
-        return init(keys, hyperparams)
+        return init(seed, hyperparams)
 
     @staticmethod
     def _plan_arrays(plan):
+        """The plan as NumPy scalars: the call converts them, no eager op compiles."""
         start, num_iterations, evaluate = plan
-        return jnp.int32(start), jnp.int32(num_iterations), jnp.bool_(evaluate)
+        return np.int32(start), np.int32(num_iterations), np.bool_(evaluate)
 
     def run_chunk(self, state, hyperparams, plan):
         state, metrics = self._chunk_program()(state, hyperparams, self._plan_arrays(plan))
@@ -406,7 +411,7 @@ class JaxNativeTrainer(interfaces.Trainer):
         """Shapes and dtypes of the vmapped state of every seed (nothing computed; the
         whole state is in the checkpoint file, whatever ``folder``), from the program
         ``init_state`` runs, so that asking first costs no second trace."""
-        return self._init_program().shapes(seed_keys(self.train_config), self.hyperparams)
+        return self._init_program().shapes(np.int32(self.train_config.seed), self.hyperparams)
 
     def params_template(self):
         return self.state_template().agent.params
