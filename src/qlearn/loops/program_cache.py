@@ -44,7 +44,8 @@ FOLDER = "qlearn-programs"
 
 
 def cached_jit(fn, name: str, key: str | None, donate_argnums=(), **jit_options):
-    """``jax.jit(fn, donate_argnums=..., **jit_options)``, whose traced program is read
+    """``jax.jit(fn, donate_argnums=..., **jit_options)`` with every argument placed on
+    the default device (``in_shardings``, unless given), whose traced program is read
     from (or written to) the program cache when ``key`` is given and a compilation cache
     directory is set. ``name`` labels the file; ``key`` must determine everything ``fn``
     closes over. Positional arguments only.
