@@ -7,11 +7,17 @@
     network (no double Q), squared loss, no gradient clipping). Wall time includes compiling. If
     stable-baselines3 is importable, its DQN runs the same settings and the ratio is printed.
 (b) ``--part solve``: time-to-solve with qlearn's defaults: seconds from process start until
-    the greedy eval mean over 10 episodes first reaches >= 475, one process per seed, with
+    the greedy eval mean (the defaults' 20 episodes) first reaches >= 475, one process per seed, with
     an empty compilation cache (cold) and then a filled one (warm).
+(c) ``--part compile``: what a cold start of the defaults compiles: the run's init and chunk
+    programs lowered and compiled ``--repeats`` times in this process (no persistent
+    cache), with the seconds of each and the size of the compiled program (HLO
+    instructions, fusions, and the share of the integer ops threefry's hash is made of).
+    Set JAX's own ``JAX_DEFAULT_PRNG_IMPL=rbg`` to see the RngBitGenerator's cost instead.
 
     python benchmarks/cartpole.py --part cleanrl
     python benchmarks/cartpole.py --part solve --seeds 10
+    python benchmarks/cartpole.py --part compile --repeats 3
 """
 
 from __future__ import annotations
@@ -123,14 +129,62 @@ def part_solve(num_seeds: int) -> None:
                           "median_time_to_solve_s": statistics.median(times)}), flush=True)
 
 
+def part_compile(repeats: int) -> None:
+    import collections
+    import re
+    import statistics
+
+    import jax
+    import numpy as np
+
+    from qlearn.core import seeding
+    from qlearn.experiment.configs import make_configs
+    from qlearn.loops import skeleton
+    from qlearn.loops.jax_native import make_trainer
+
+    trainer = make_trainer(*make_configs(env="CartPole-v1"))
+    hyperparams, seed, num_seeds = trainer.hyperparams, np.int32(0), 1
+    # the trainer's two programs with its options (the init at the run-once level)
+    init = trainer._over_seeds(trainer.init, (0, None))
+    programs = {
+        "init": (jax.jit(lambda s, h: init(seeding.seed_keys(s, num_seeds), h)),
+                 (seed, hyperparams), skeleton.RUN_ONCE_COMPILER_OPTIONS),
+        "chunk": (jax.jit(trainer._over_seeds(trainer.chunk, (0, None, None)), donate_argnums=0),
+                  (trainer.state_template(), hyperparams, trainer._plan_arrays((0, 1, True))),
+                  None)}
+    for name, (program, args, options) in programs.items():
+        lower_s, compile_s = [], []
+        for _ in range(repeats):
+            jax.clear_caches()  # every repeat traces, lowers and compiles afresh
+            start = time.perf_counter()
+            lowered = program.trace(*args).lower()
+            lower_s.append(time.perf_counter() - start)
+            start = time.perf_counter()
+            compiled = lowered.compile(options)
+            compile_s.append(time.perf_counter() - start)
+        ops = collections.Counter(re.findall(r"= \S+ ([a-z][\w-]*)\(", compiled.as_text()))
+        hash_ops = sum(ops[op] for op in ("xor", "or", "shift-left", "shift-right-logical"))
+        print(json.dumps({
+            "benchmark": "compile_defaults", "program": name,
+            "prng_impl": jax.config.jax_default_prng_impl,
+            "straight_line_threefry": seeding.STRAIGHT_LINE_THREEFRY,
+            "trace_lower_s": round(statistics.median(lower_s), 3),
+            "compile_s": round(statistics.median(compile_s), 3),
+            "compile_all_s": [round(t, 3) for t in compile_s],
+            "hlo_instructions": sum(ops.values()), "fusions": ops["fusion"],
+            "hash_op_share": round(hash_ops / max(1, sum(ops.values())), 3),
+            "load_avg_1min": os.getloadavg()[0]}), flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--part", choices=("cleanrl", "solve", "all"), default="all")
+    parser.add_argument("--part", choices=("cleanrl", "solve", "compile", "all"), default="all")
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--eval-period", type=int, default=10_000)
     parser.add_argument("--num-envs", type=int, default=1,
                         help="parallel envs for the CleanRL-settings run (CleanRL uses 1)")
+    parser.add_argument("--repeats", type=int, default=3, help="compiles per program (compile)")
     parser.add_argument("--child-seed", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child_seed is not None:
@@ -140,6 +194,8 @@ def main() -> None:
         part_cleanrl(args.seed, args.eval_period, args.num_envs)
     if args.part in ("solve", "all"):
         part_solve(args.seeds)
+    if args.part in ("compile", "all"):
+        part_compile(args.repeats)
 
 
 if __name__ == "__main__":
