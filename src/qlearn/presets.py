@@ -145,7 +145,9 @@ PRESETS: dict[str, dict[str, dict]] = {
     # returns; 4 envs, so an iteration is 4 env steps and 4 gradient steps. Seeds 0-9
     # (2026-12-15, docs/benchmarks.md): 8 end >= 150 (the others at 127.4 and 138.1),
     # IQM 186.5; with 1-step returns 7 (IQM 198.7). Seeds 10-19 (2026-12-17): 7 end
-    # >= 150 (118.7, 102.2 and 149.1 after passing 150 earlier), IQM 180.0.
+    # >= 150 (118.7, 102.2 and 149.1 after passing 150 earlier), IQM 180.0; again on
+    # 2026-12-22, with the bits of later changes: 9 (148.2 the low), IQM 206.3. A 100k
+    # replay (the whole run) instead of the zoo's 50k was no better (16 of 20).
     "lunarlander": {
         "agent": dict(hidden_sizes=(256, 256), norm="layer_norm", learning_rate=1e-3,
                       learning_rate_decay=True, batch_size=128, buffer_size=50_000,
