@@ -139,20 +139,16 @@ def part_compile(repeats: int) -> None:
 
     from qlearn.core import seeding
     from qlearn.experiment.configs import make_configs
-    from qlearn.loops import skeleton
     from qlearn.loops.jax_native import make_trainer
 
     trainer = make_trainer(*make_configs(env="CartPole-v1"))
-    hyperparams, seed, num_seeds = trainer.hyperparams, np.int32(0), 1
-    # the trainer's two programs with its options (the init at the run-once level)
-    init = trainer._over_seeds(trainer.init, (0, None))
-    programs = {
-        "init": (jax.jit(lambda s, h: init(seeding.seed_keys(s, num_seeds), h)),
-                 (seed, hyperparams), skeleton.RUN_ONCE_COMPILER_OPTIONS),
-        "chunk": (jax.jit(trainer._over_seeds(trainer.chunk, (0, None, None)), donate_argnums=0),
-                  (trainer.state_template(), hyperparams, trainer._plan_arrays((0, 1, True))),
-                  None)}
-    for name, (program, args, options) in programs.items():
+    hyperparams, seed = trainer.hyperparams, np.int32(0)
+    # the trainer's own two programs, with its options (the init at the run-once level)
+    programs = {"init": (trainer._init_program().jitted, (seed, hyperparams)),
+                "chunk": (trainer._chunk_program().jitted,
+                          (trainer.state_template(), hyperparams,
+                           trainer._plan_arrays((0, 1, True))))}
+    for name, (program, args) in programs.items():
         lower_s, compile_s = [], []
         for _ in range(repeats):
             jax.clear_caches()  # every repeat traces, lowers and compiles afresh
@@ -160,7 +156,7 @@ def part_compile(repeats: int) -> None:
             lowered = program.trace(*args).lower()
             lower_s.append(time.perf_counter() - start)
             start = time.perf_counter()
-            compiled = lowered.compile(options)
+            compiled = lowered.compile()
             compile_s.append(time.perf_counter() - start)
         ops = collections.Counter(re.findall(r"= \S+ ([a-z][\w-]*)\(", compiled.as_text()))
         hash_ops = sum(ops[op] for op in ("xor", "or", "shift-left", "shift-right-logical"))

@@ -53,7 +53,9 @@ def cached_jit(fn, name: str, key: str | None, donate_argnums=(), **jit_options)
     The result's ``shapes(*args)`` is ``jax.eval_shape`` of the call (shapes and dtypes of
     the outputs, nothing computed), read from the same program: a run that asks for its
     state's shapes before making the state traces once, or not at all when warm. Its
-    ``compile_ahead(*args)`` starts the trace and compile in the background (see above)."""
+    ``compile_ahead(*args)`` starts the trace and compile in the background (see above);
+    its ``jitted`` is the plain ``jax.jit`` of ``fn`` with these options (for timing a
+    trace, lower and compile outside the program cache)."""
     donate = (donate_argnums,) if isinstance(donate_argnums, int) else tuple(donate_argnums)
     # every argument placed on the one device: the loop's state is committed to it (the
     # output of a program), its floats and plans are not, and a program compiled ahead
@@ -113,7 +115,7 @@ def cached_jit(fn, name: str, key: str | None, donate_argnums=(), **jit_options)
         settle()
         ahead.append(_background().submit(work))
 
-    call.shapes, call.compile_ahead = shapes, compile_ahead
+    call.shapes, call.compile_ahead, call.jitted = shapes, compile_ahead, plain
     return call
 
 
