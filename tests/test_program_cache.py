@@ -68,13 +68,59 @@ def test_another_key_or_shape_is_another_program(cache_dir):
 
 
 @pytest.mark.edge
-def test_a_damaged_program_file_is_traced_again_and_rewritten(cache_dir):
+@pytest.mark.parametrize("damage", ["replace", "flip"])
+def test_a_damaged_program_file_is_deleted_traced_again_and_rewritten(cache_dir, damage):
+    """A file that is not a program, or one whose StableHLO has a flipped byte (which JAX
+    would reject only when lowering it: "Failed to deserialize StableHLO"), is deleted
+    with one warning line and the program traced again."""
+    from qlearn.errors import QlearnWarning
+
     _traced_twice()
     [path] = (cache_dir / program_cache.FOLDER).glob("toy-*.bin")
-    path.write_bytes(b"not a program")
-    _, second, traced_first, traced_second = _traced_twice()
+    if damage == "replace":
+        path.write_bytes(b"not a program")
+    else:
+        data = bytearray(path.read_bytes())
+        data[len(data) // 2] ^= 0xFF
+        path.write_bytes(bytes(data))
+    with pytest.warns(QlearnWarning, match="program cache entry .* was damaged"):
+        _, second, traced_first, traced_second = _traced_twice()
     assert traced_first == 1 and traced_second == 0  # the first rewrote it
     np.testing.assert_array_equal(second["sum"], [0.5, 2.5, 4.5])
+    assert path.read_bytes().startswith(program_cache.MAGIC)
+
+
+@pytest.mark.edge
+def test_a_full_cache_disk_leaves_no_partial_entry(cache_dir, monkeypatch):
+    """A write that fails midway (ENOSPC) leaves nothing in the folder: the run goes on
+    uncached, and no 0-byte or truncated entry is read back later."""
+    import errno
+    import tempfile
+
+    real = tempfile.NamedTemporaryFile
+
+    class Full:
+        def __init__(self, **kwargs):
+            self.file = real(**kwargs)
+            self.name = self.file.name
+
+        def __enter__(self):
+            return self
+
+        def write(self, data):
+            self.file.write(data[:10])
+            self.file.flush()
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        def __exit__(self, *exc):
+            self.file.close()
+            return False
+
+    monkeypatch.setattr(program_cache.tempfile, "NamedTemporaryFile", Full)
+    first, second, traced_first, traced_second = _traced_twice()
+    assert (traced_first, traced_second) == (1, 1)  # nothing cached: both traced
+    np.testing.assert_array_equal(second["sum"], [0.5, 2.5, 4.5])
+    assert list((cache_dir / program_cache.FOLDER).iterdir()) == []
 
 
 @pytest.mark.edge

@@ -156,12 +156,32 @@ def test_a_run_that_stopped_before_its_first_checkpoint_resumes_from_the_start(
     with pytest.raises(_Died):
         qlearn.train(AGENT, out=run, tensorboard=False, on_chunk=die, **TRAIN)
     assert (run / "config.json").exists() and not driver.checkpoint_files(run)
-    code, _, err = run_cli(["train", *FLAGS, "--out", run])
+    # another command is refused; the same one starts the run again, as resume does
+    code, _, err = run_cli(["train", *FLAGS, "--seed", "7", "--out", run])
     assert "already holds a run" in _one_error_line(err, code)
-    resumed = qlearn.resume(run, tensorboard=False)
+    with pytest.raises(_Died):
+        qlearn.train(AGENT, out=run, tensorboard=False, on_chunk=die, **TRAIN)
+    again = qlearn.train(AGENT, out=run, tensorboard=False, **TRAIN)
+    _same_params(again.params, finished.params)
+    assert [r["step"] for r in read_metrics(run)] == [r["step"] for r in finished.metrics]
+    with pytest.raises(_Died):
+        qlearn.train(AGENT, out=tmp_path / "second", tensorboard=False, on_chunk=die, **TRAIN)
+    resumed = qlearn.resume(tmp_path / "second", tensorboard=False)
     _same_params(resumed.params, finished.params)
     assert [r["eval_return_mean"] for r in resumed.metrics] == \
         [r["eval_return_mean"] for r in finished.metrics]
+
+
+def test_a_folder_whose_first_write_failed_is_accepted_again(tmp_path, finished):
+    """A run whose first write hit a full disk (config.json written, metrics.csv not)
+    leaves a folder the same command accepts again; another run's folder is refused."""
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text('{"format_version": 1, "algo": "dq')  # cut short
+    again = qlearn.train(AGENT, out=run, tensorboard=False, **TRAIN)
+    _same_params(again.params, finished.params)
+    with pytest.raises(RunFolderError, match="already holds a run"):
+        qlearn.train(AGENT, out=run, tensorboard=False, **TRAIN)
 
 
 # ----- 3. user-caused OS errors are one line ------------------------------------------------

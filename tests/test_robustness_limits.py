@@ -136,6 +136,7 @@ def test_split_chunks_change_no_result_and_resume_at_a_split_is_exact(tmp_path, 
 
     whole = qlearn.train(AGENT, out=tmp_path / "whole", tensorboard=False, **TRAIN)
     monkeypatch.setattr(skeleton, "MAX_CHUNK_STEPS", 96)  # ends 96, 192, 200, 288, 384, ...
+    monkeypatch.setattr(skeleton, "CHUNK_SECONDS", 1e9)  # whatever this machine's pace
     split = qlearn.train(AGENT, out=tmp_path / "split", tensorboard=False, **TRAIN)
     _same_params(split.params, whole.params)
     real = jax_native.JaxNativeTrainer.run_chunk

@@ -1,7 +1,5 @@
 """``python -m qlearn ...``: the same as the ``qlearn`` command."""
 
-import sys
+from qlearn.cli import console
 
-from qlearn.cli import main
-
-sys.exit(main())
+console()

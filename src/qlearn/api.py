@@ -27,9 +27,9 @@ from qlearn.errors import ConfigError, is_int, require
 from qlearn.experiment.compare import run_compare as compare
 from qlearn.experiment.compile_cache import enable_compilation_cache
 from qlearn.experiment.configs import make_configs
-from qlearn.experiment.driver import drive, resume, run_trial
+from qlearn.experiment.driver import claim, drive, resume, run_trial
 from qlearn.experiment.results import CHECKPOINTS, TrainResult, load, load_params
-from qlearn.experiment.run_folder import check_output_path
+from qlearn.experiment.run_folder import check_output_path, config_dict
 from qlearn.experiment.sweep_run import SweepResult, run_sweep as sweep
 from qlearn.envs import registry, spaces
 from qlearn.loops import collect as collection
@@ -107,16 +107,18 @@ def train(config=None, *, env: str = "CartPole-v1", seeds: int = 1,
                           "options (they were resolved with it)")
     else:
         select.validate(config, train_config)
+    run = config_dict(algo_name(config), config, train_config)
     if apex_config is None:
-        return drive(select.make_trainer(config, train_config), out, progress, tensorboard,
-                     on_chunk)
-    trainer = apex.make_trainer(config, train_config, apex_config)
-    try:
-        return drive(trainer, out, progress, tensorboard, on_chunk,
-                     extra_config={"distributed": {"kind": "apex",
-                                                   **dataclasses.asdict(apex_config)}})
-    finally:
-        trainer.close()
+        with claim(out, run):  # a folder holding another run is refused before building
+            return drive(select.make_trainer(config, train_config), out, progress,
+                         tensorboard, on_chunk)
+    extra = {"distributed": {"kind": "apex", **dataclasses.asdict(apex_config)}}
+    with claim(out, {**run, **extra}):
+        trainer = apex.make_trainer(config, train_config, apex_config)
+        try:
+            return drive(trainer, out, progress, tensorboard, on_chunk, extra_config=extra)
+        finally:
+            trainer.close()
 
 
 def evaluate(run_dir: str | Path, episodes: int = 10, seed: int = 1,
@@ -161,15 +163,13 @@ def record_video(run_dir: str | Path, path: str | Path | None = None, seed: int 
     from qlearn.experiment import video
     from qlearn.loops import recording
 
+    path = video.output_path(run_dir, path)
     agent_config, train_config, params = load_params(run_dir, which)
     if not is_int(seed_index) or not 0 <= seed_index < train_config.num_seeds:
         raise ConfigError("seed_index", seed_index,
                           f"must be in [0, {train_config.num_seeds})")
     params = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[seed_index], params)
     trainer = select.make_trainer(agent_config, dataclasses.replace(train_config, offline=""))
-    path = Path(run_dir) / "video.mp4" if path is None else check_output_path(path, "video")
-    if path.suffix.lower() not in video.FORMATS:
-        raise ConfigError("video", str(path), f"allowed file types: {', '.join(video.FORMATS)}")
     frames, total = recording.episode(trainer, params, seed)
     video.write(frames, path, fps=fps)
     return path, total, len(frames)

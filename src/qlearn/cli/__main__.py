@@ -1,7 +1,5 @@
 """``python -m qlearn.cli ...``: the same as the ``qlearn`` console script."""
 
-import sys
+from qlearn.cli import console
 
-from qlearn.cli import main
-
-sys.exit(main())
+console()

@@ -204,9 +204,6 @@ def _cmd_train(args) -> int:
         ApexConfig(**apex_fields).validate(agent_config, train_config)
     out = check_output_path(args.out or Path("runs") / (f"{algo}-{train_config.env}-"
                                                         f"{time.strftime('%Y%m%d-%H%M%S')}"))
-    if (out / "config.json").exists():
-        raise ConfigError("out", str(out), "already holds a run; choose another folder, or "
-                          "continue it with --resume")
     api.enable_compilation_cache()
     try:
         distributed = {"distributed": args.distributed, **apex_fields} if args.distributed \
@@ -221,8 +218,12 @@ def _cmd_train(args) -> int:
 
 def _interrupted(stopped: TrainingInterrupted, out: Path) -> int:
     name = signal.Signals(stopped.signum).name
-    print(f"qlearn: {name} at step {stopped.step}: checkpoint written to {stopped.checkpoint}; "
-          f"resume with: qlearn train --resume {out}", file=sys.stderr)
+    if stopped.checkpoint is None:  # before its first chunk ended: nothing to save
+        print(f"qlearn: {name} before training began; nothing to save; the same command "
+              f"starts it again", file=sys.stderr)
+    else:
+        print(f"qlearn: {name} at step {stopped.step}: checkpoint {stopped.checkpoint}; "
+              f"resume with: qlearn train --resume {out}", file=sys.stderr)
     return 128 + stopped.signum
 
 
@@ -346,6 +347,11 @@ def _cmd_collect(args) -> int:
 def _cmd_evaluate(args) -> int:
     import qlearn.api as api
 
+    from qlearn.experiment import video
+
+    video_path = None if args.video in (None, True) else args.video
+    if args.video is not None:
+        video_path = video.output_path(args.run, video_path)  # checked before evaluating
     api.enable_compilation_cache()
     returns = api.evaluate(args.run, episodes=args.episodes, seed=args.seed, which=args.params)
     for seed, row in enumerate(returns):
@@ -353,8 +359,7 @@ def _cmd_evaluate(args) -> int:
               f"min {row.min():.1f}  max {row.max():.1f}  ({len(row)} episodes)")
     print(f"all seeds: mean {returns.mean():.1f}")
     if args.video is not None:
-        path = None if args.video is True else args.video
-        path, total, num_frames = api.record_video(args.run, path, seed=args.seed,
+        path, total, num_frames = api.record_video(args.run, video_path, seed=args.seed,
                                                    which=args.params)
         print(f"video of one episode of seed 0 (return {total:.1f}, {num_frames} frames): "
               f"{path}")

@@ -94,6 +94,8 @@ class ApexTrainer(ApexCheckpoints, interfaces.Trainer):
       env: None (``train_config.env``), a Gymnasium id or an env factory (picklable).
     """
 
+    paced = False  # a chunk lasts as long as the actors take to fill it: the fixed plan
+
     def __init__(self, agent_config, train_config, apex: ApexConfig, env=None):
         self.apex = apex
         self.source = train_config.env if env is None else env

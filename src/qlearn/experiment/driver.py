@@ -19,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import re
+import shutil
 import signal
 import threading
 import warnings
@@ -31,14 +32,14 @@ import numpy as np
 from qlearn.agents.registry import algo_name
 from qlearn.errors import (CorruptFileError, QlearnWarning, RunFolderError, RunWriteError,
                            TrainingDiverged, TrainingInterrupted, os_error_message)
-from qlearn.experiment import checkpoint
+from qlearn.experiment import checkpoint, interrupts
 from qlearn.experiment.clock import process_seconds
 from qlearn.experiment.configs import comparable, configs_from_dict
 from qlearn.experiment.preflight import check_memory, warn_cannot_learn
 from qlearn.experiment.progress import ProgressBar
 from qlearn.experiment.results import TrainResult, is_finished, write_final
 from qlearn.experiment.run_folder import RunWriter, check_output_path, config_dict, hold, \
-    read_config, rows_from_metrics, write_atomic
+    read_config, rows_from_metrics, same_config, write_atomic
 from qlearn.loops import select, skeleton
 
 # The lock every writer of a run folder holds (train, resume, sweep trials, Ape-X):
@@ -51,34 +52,63 @@ _STEP_FILE = re.compile(r"step_(\d+)\.ckpt$")
 _DIVERGENCE_FIELDS = ("learning_rate", "max_grad_norm")
 
 
-class StopRequest:
-    """Turns SIGINT/SIGTERM into a request to stop after the current chunk.
+# The StopRequests of the drives running in this process (the CLI's watchdog reads them).
+ACTIVE: list["StopRequest"] = []
 
-    A second SIGINT raises KeyboardInterrupt at once (the last checkpoint stays intact).
+
+class StopRequest:
+    """Turns SIGINT/SIGTERM into a stop of the run.
+
+    Until the run's first chunk in this process has ended (building, compiling) there is
+    nothing new to save: the signal raises TrainingInterrupted at once, abandoning the
+    compile (the folder keeps what it had: a fresh run's start, or the checkpoint the
+    run resumed from). After that it asks the run to stop after the current chunk (a
+    chunk lasts about ``skeleton.CHUNK_SECONDS``), with a checkpoint first; a second
+    SIGINT raises KeyboardInterrupt at once (the last checkpoint stays intact).
     Handlers are installed only in the main thread (and only when ``enabled``) and
     restored on exit.
+
+    Attributes:
+      signum: the signal that asked for the stop, or None.
+      started: whether a chunk has ended (signals then wait for the next chunk's end).
+      step, checkpoint: the env step and the checkpoint file the run stands at (what an
+        early TrainingInterrupted names).
     """
 
-    def __init__(self, enabled: bool = True):
+    def __init__(self, enabled: bool = True, step: int = 0, checkpoint=None):
         self.signum = None
         self.enabled = enabled
+        self.started = False
+        self.step, self.checkpoint = step, checkpoint
         self._previous = {}
 
-    def _handle(self, signum, _frame):
-        if self.signum is not None and signum == signal.SIGINT:
+    def _handle(self, signum, frame):
+        second = self.signum is not None and signum == signal.SIGINT
+        if (second or not self.started) and interrupts.defer(signum, frame):
+            return  # inside a gc callback, which would drop the exception: sent again
+        if second:
             raise KeyboardInterrupt
         self.signum = signum
+        if not self.started:
+            raise TrainingInterrupted(signum, self.step, self.checkpoint)
 
     def __enter__(self):
         if self.enabled and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 self._previous[sig] = signal.signal(sig, self._handle)
+        ACTIVE.append(self)
         return self
 
     def __exit__(self, *exc):
+        ACTIVE.remove(self)
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)
         return False
+
+
+def stopping_at_chunk_end() -> bool:
+    """Whether a run in this process will answer a signal at its next chunk's end."""
+    return any(stop.started and stop._previous for stop in ACTIVE)
 
 
 def checkpoint_files(run_dir: Path) -> list[Path]:
@@ -171,13 +201,49 @@ def drive(trainer, out=None, progress: bool = False, tensorboard: bool = True,
         return _drive(trainer, None, progress, tensorboard, on_chunk, state, rows,
                       wall_offset, checkpoint_sink, handle_signals, extra_config,
                       resuming, resumed_from)
-    with hold(out):
-        if state is None and not resuming and (out / "config.json").exists():
-            raise RunFolderError(f"{out}: already holds a run; choose another folder, or "
-                                 f"continue it with resume")
+    fresh = state is None and not resuming
+    with claim(out, run_config(trainer, extra_config) if fresh else None):
         return _drive(trainer, out, progress, tensorboard, on_chunk, state, rows,
                       wall_offset, checkpoint_sink, handle_signals, extra_config,
                       resuming, resumed_from)
+
+
+def run_config(trainer, extra_config: dict | None = None) -> dict:
+    """What a trainer's run folder's config.json holds."""
+    return {**config_dict(algo_name(trainer.agent_config), trainer.agent_config,
+                          trainer.train_config), **(extra_config or trainer.extra_config)}
+
+
+@contextlib.contextmanager
+def claim(out, config: dict | None = None):
+    """Hold the run folder ``out`` (its lock; nothing when None) for the ``with`` block.
+    With ``config`` (what config.json will hold), for a fresh run of it: a folder that
+    holds another run is refused (RunFolderError).
+
+    A folder this same run left before its first checkpoint (its first write failed, or
+    it was killed early) holds nothing to keep: it is accepted again, its partial
+    metrics and TensorBoard logs cleared. ``train`` claims its folder before building
+    anything, so that a folder in use is refused at once."""
+    if out is None:
+        yield None
+        return
+    out = check_output_path(out)
+    with hold(out):
+        if config is not None and (out / "config.json").exists():
+            if not _left_unstarted(out, config):
+                raise RunFolderError(f"{out}: already holds a run; choose another folder, "
+                                     f"or continue it with resume")
+            shutil.rmtree(out / "tb", ignore_errors=True)
+            (out / "metrics.csv").unlink(missing_ok=True)
+        yield out
+
+
+def _left_unstarted(out: Path, config: dict) -> bool:
+    """Whether ``out`` holds only what a run of ``config`` writes before its first
+    checkpoint (config.json equal, or cut short: a failed first write)."""
+    if checkpoint_files(out) or is_finished(out):
+        return False
+    return same_config(out, config) is not False
 
 
 def _drive(trainer, out, progress, tensorboard, on_chunk, state, rows, wall_offset,
@@ -186,18 +252,18 @@ def _drive(trainer, out, progress, tensorboard, on_chunk, state, rows, wall_offs
     agent_config, train_config = trainer.agent_config, trainer.train_config
     if state is None and not resuming:
         warn_cannot_learn(agent_config, train_config)
-    config = {**config_dict(algo_name(agent_config), agent_config, train_config),
-              **(extra_config or trainer.extra_config)}
+    config = run_config(trainer, extra_config)
     out = Path(out) if out is not None else None
     writer = RunWriter(out, config, tensorboard, rows) if out is not None else None
     rows = list(rows or [])
     bar = ProgressBar(train_config.total_steps) if progress else None
-    stop = StopRequest(handle_signals)
     saved = {"step": 0 if state is None else int(jax.device_get(trainer.view(state).step)[0]),
              "path": None if resumed_from is None else Path(resumed_from)}
+    stop = StopRequest(handle_signals, saved["step"], saved["path"])
     checkpointing = out is not None or checkpoint_sink is not None
 
     def record(state, metrics):
+        stop.started = True  # a chunk has ended: from now on a signal waits for a checkpoint
         step = int(metrics["step"][0])
         wall = wall_offset + process_seconds()
         if metrics["evaluated"].any():
@@ -258,14 +324,15 @@ def resume(run_dir: str | Path, progress: bool = False, tensorboard: bool = True
     run_dir = Path(run_dir)
     config = read_config(run_dir)
     agent_config, train_config = configs_from_dict(config, run_dir)
-    if "distributed" in config:  # an Ape-X run: its actors and shards start again
-        from qlearn.distributed import apex
+    with hold(run_dir):  # before anything is built: a folder in use is refused at once
+        if "distributed" in config:  # an Ape-X run: its actors and shards start again
+            from qlearn.distributed import apex
 
-        trainer = apex.trainer_from_config(agent_config, train_config, config["distributed"])
-    else:
-        trainer = select.make_trainer(agent_config, train_config)
-    try:
-        with hold(run_dir):
+            trainer = apex.trainer_from_config(agent_config, train_config,
+                                               config["distributed"])
+        else:
+            trainer = select.make_trainer(agent_config, train_config)
+        try:
             found = checkpoint_files(run_dir)
             if not found and not is_finished(run_dir):
                 # it stopped before its first checkpoint: start it as a fresh run would
@@ -282,8 +349,8 @@ def resume(run_dir: str | Path, progress: bool = False, tensorboard: bool = True
             return drive(trainer, run_dir, progress, tensorboard, on_chunk, state=state,
                          rows=header["rows"], wall_offset=header["wall_s"], resuming=True,
                          resumed_from=path)
-    finally:
-        trainer.close()
+        finally:
+            trainer.close()
 
 
 def run_trial(agent_config, train_config, checkpoint_data: bytes | None,

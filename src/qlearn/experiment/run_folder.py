@@ -199,6 +199,21 @@ def read_config(run_dir: Path) -> dict:
     return data
 
 
+def same_config(run_dir: Path, config: dict) -> bool | None:
+    """Whether RUN/config.json holds ``config`` (the library version aside): None when it
+    is missing or cut short (empty, or not whole JSON: a first write that failed), else
+    True or False."""
+    from qlearn.experiment.configs import comparable
+
+    try:
+        found = json.loads((Path(run_dir) / "config.json").read_bytes().decode())
+    except FileNotFoundError:
+        return None
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return None
+    return comparable(found) == comparable(config) if isinstance(found, dict) else False
+
+
 def rows_from_metrics(metrics: dict, wall_s: float) -> list[dict]:
     """One metrics row per seed from a chunk's arrays of shape [num_seeds]."""
     rows = []

@@ -22,13 +22,15 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from qlearn.errors import ConfigError
-from qlearn.experiment.run_folder import RunWriter, versioned, write_config
+from qlearn.experiment.run_folder import (RunWriter, hold, same_config, versioned, write_atomic,
+                                         write_config)
 from qlearn.tabular import td
 from qlearn.tabular.td_config import (ALL_ALGOS, EVALUATIONS, PLANNING_ALGOS,
                                        GridworldConfig, validate_gridworld)
@@ -72,10 +74,26 @@ class TabularResult:
     max_q_error: float | None = None
 
 
-def check_out(out: Path) -> None:
-    """ConfigError if ``out`` already holds a run."""
-    if (Path(out) / "config.json").exists():
+# Written last by every tabular command: a folder without it holds an unfinished run.
+DONE = "result.json"
+
+
+def check_out(out: Path, config: dict) -> None:
+    """ConfigError if ``out`` holds another run, or this run finished. A folder that the
+    same command left unfinished (interrupted, or its first write failed) is accepted:
+    the run starts again and rewrites every file (tabular runs are short and keep no
+    checkpoints)."""
+    same = same_config(out, config)
+    if (Path(out) / "config.json").exists() and ((Path(out) / DONE).exists() or same is False):
         raise ConfigError("out", str(out), "already holds a run; choose another folder")
+
+
+def _finish(out: Path, result):
+    """Write ``result`` (a dataclass) as RUN/result.json, the file that marks the run
+    finished; returns it."""
+    write_atomic(out / DONE, (json.dumps(dataclasses.asdict(result), indent=1, default=float) + "\n")
+                 .encode())
+    return result
 
 
 def validate(env_id: str, algo: str, config: td.TDConfig, run: td.TDRunConfig,
@@ -106,11 +124,20 @@ def run_tabular(env_id: str, algo: str, config: td.TDConfig, run: td.TDRunConfig
       ConfigError: bad input, or ``out`` already holds a run (before anything is written).
     """
     mdp = validate(env_id, algo, config, run, evaluation)
-    out = Path(out)
-    check_out(out)
     if algo in PLANNING_ALGOS:
-        return _run_planning(mdp, env_id, algo, config.gamma, evaluation, out)
-    return _run_td(mdp, env_id, config, run, out, progress)
+        written = versioned({"algo": algo, "env": env_id, "gamma": config.gamma,
+                             "evaluation": evaluation})
+    else:
+        written = versioned({"algo": config.algo, "env": env_id,
+                             "tabular": dataclasses.asdict(config),
+                             "run": dataclasses.asdict(run)})
+    with hold(out):
+        out = Path(out)
+        check_out(out, written)
+        if algo in PLANNING_ALGOS:
+            return _finish(out, _run_planning(mdp, env_id, algo, config.gamma, evaluation,
+                                              out, written))
+        return _finish(out, _run_td(mdp, env_id, config, run, out, progress, written))
 
 
 def _grid_pictures(out: Path, mdp, v, title: str, policy=None, q=None) -> str | None:
@@ -126,7 +153,8 @@ def _grid_pictures(out: Path, mdp, v, title: str, policy=None, q=None) -> str | 
     return text
 
 
-def _run_planning(mdp, env_id, algo, gamma, evaluation, out: Path) -> TabularResult:
+def _run_planning(mdp, env_id, algo, gamma, evaluation, out: Path,
+                  config: dict) -> TabularResult:
     from qlearn.experiment import plots
     from qlearn.tabular import figures, planning
 
@@ -143,7 +171,6 @@ def _run_planning(mdp, env_id, algo, gamma, evaluation, out: Path) -> TabularRes
                          "policy_changes": step.num_changed,
                          "eval_return_mean": planning.finite_horizon_return(mdp, step.policy)})
     v, q, policy = result.v, result.q, result.policy
-    config = versioned({"algo": algo, "env": env_id, "gamma": gamma, "evaluation": evaluation})
     RunWriter(out, config, tensorboard=False, rows=rows,
               columns=_PLANNING_COLUMNS[algo]).close()
     np.save(out / "q_table.npy", q)
@@ -164,7 +191,8 @@ def _run_planning(mdp, env_id, algo, gamma, evaluation, out: Path) -> TabularRes
                          num_iterations=result.num_iterations)
 
 
-def _run_td(mdp, env_id, config, run, out: Path, progress: bool) -> TabularResult:
+def _run_td(mdp, env_id, config, run, out: Path, progress: bool,
+            written: dict) -> TabularResult:
     from qlearn.envs import registry
     from qlearn.experiment import plots
     from qlearn.experiment.clock import process_seconds
@@ -177,10 +205,8 @@ def _run_td(mdp, env_id, config, run, out: Path, progress: bool) -> TabularResul
     except planning.PlanningError:
         q_star = None  # no finite Q* under this gamma: the metric stays NaN
     learner = td.make_trainer(config, run, env, env_params, q_star=q_star)
-    writer = RunWriter(out, versioned({"algo": config.algo, "env": env_id,
-                                       "tabular": dataclasses.asdict(config),
-                                       "run": dataclasses.asdict(run)}),
-                       tensorboard=False, columns=("seed", *TD_COLUMNS, "wall_s"))
+    writer = RunWriter(out, written, tensorboard=False,
+                       columns=("seed", *TD_COLUMNS, "wall_s"))
     rows: list[dict] = []
     bar = ProgressBar(run.budget, unit=run.unit, value_label="greedy") if progress else None
 
@@ -230,12 +256,28 @@ def run_gridworld(config: GridworldConfig, out: Path) -> str:
       ConfigError: a bad option, ``out`` already holds a run, or gamma = 1 (policy
         iteration from "always right" cannot evaluate it), before anything is written.
     """
+    validate_gridworld(config)
+    written = versioned({"algo": "gridworld", **dataclasses.asdict(config)})
+    with hold(out):
+        out = Path(out)
+        check_out(out, written)
+        report = _gridworld(config, out, written)
+        _finish(out, GridworldResult(report))
+    return report
+
+
+@dataclass(frozen=True)
+class GridworldResult:
+    """What result.json of a gridworld run holds: the report (also gridworld.txt)."""
+
+    report: str
+
+
+def _gridworld(config: GridworldConfig, out: Path, written: dict) -> str:
+    """``run_gridworld``'s work, its folder held and checked."""
     from qlearn.envs.gridworld import RIGHT, always_action, make_env, make_gridworld
     from qlearn.tabular import figures, planning
 
-    validate_gridworld(config)
-    out = Path(out)
-    check_out(out)
     c, n = config, config.size
     mdp = make_gridworld(n, n, slip_prob=c.slip_prob, max_steps_in_episode=max(100, 4 * n * n))
     name = f"{n}x{n} GridWorld" + (f", slip {c.slip_prob:g}" if c.slip_prob else "")
@@ -281,8 +323,7 @@ def run_gridworld(config: GridworldConfig, out: Path) -> str:
                      f"episodes on average over {c.num_seeds} seeds "
                      f"(min {found.min()}, max {found.max()})")
 
-    out.mkdir(parents=True, exist_ok=True)
-    write_config(out, versioned({"algo": "gridworld", **dataclasses.asdict(c)}))
+    write_config(out, written)
     panels = [dict(v=s.v, policy=s.policy, title="step 0: always right" if k == 0
                    else f"step {k}: {s.num_changed} changed")
               for k, s in enumerate(pi.history)]

@@ -12,6 +12,17 @@ from qlearn.errors import ConfigError
 FORMATS = (".mp4", ".gif")
 
 
+def output_path(run_dir, path=None) -> Path:
+    """The file a video of the run ``run_dir`` goes to: ``path`` (checked: creatable, an
+    .mp4 or .gif), or RUN/video.mp4. One-line ConfigError naming ``video`` otherwise."""
+    from qlearn.experiment.run_folder import check_output_path
+
+    path = Path(run_dir) / "video.mp4" if path is None else check_output_path(path, "video")
+    if path.suffix.lower() not in FORMATS:
+        raise ConfigError("video", str(path), f"allowed file types: {', '.join(FORMATS)}")
+    return path
+
+
 def write(frames, path: Path, fps: int = 30) -> Path:
     """Write ``frames`` (a list of [height, width, 3] uint8) to ``path`` (.mp4 or .gif)."""
     import imageio.v2 as imageio

@@ -22,6 +22,7 @@ environment steps.
 from __future__ import annotations
 
 import abc
+import time
 from typing import Any, Callable, Protocol
 
 import jax
@@ -29,8 +30,8 @@ import numpy as np
 from flax import struct
 
 from qlearn.agents.registry import traced_hyperparams
-from qlearn.loops.skeleton import (Bookkeeping, IterationSizes, chunk_plans, final_step,
-                                   iteration_sizes)
+from qlearn.loops.skeleton import (Bookkeeping, IterationSizes, chunk_limit, chunk_plans,
+                                   final_step, iteration_sizes, next_chunk)
 
 
 class Agent(Protocol):
@@ -102,6 +103,9 @@ class Trainer(abc.ABC):
     """
 
     resumable = False
+    # chunks sized from their measured wall time (``skeleton.chunk_limit``); a loop whose
+    # chunk time is not its own (Ape-X: the actors') keeps the fixed plan
+    paced = True
     extra_config: dict = {}  # more top-level entries of config.json (read only)
     agent_config: Any
     train_config: Any
@@ -185,11 +189,19 @@ class Trainer(abc.ABC):
             state = self.init_state(hyperparams)
         elif not self.resumable:
             raise ValueError(f"{type(self).__name__} cannot continue from a saved state")
-        history = []
-        start = int(np.asarray(jax.device_get(self.view(state).step))[0])
-        for plan in self.chunk_plans(start):
+        # a paced run's first chunk is one iteration: its time (compile included) sizes
+        # the next, so a signal never waits for a long first chunk
+        history, limit = [], self.sizes.iteration_steps if self.paced else None
+        step = int(np.asarray(jax.device_get(self.view(state).step))[0])
+        while step < self.train_config.total_steps:
+            plan = next_chunk(self.train_config, self.sizes.iteration_steps, step, limit)
+            began = time.perf_counter()
             state, metrics = self.run_chunk(state, hyperparams, plan)
+            if self.paced:
+                limit = chunk_limit(self.sizes.iteration_steps, plan[1],
+                                    time.perf_counter() - began)
             history.append(metrics)
             if on_chunk is not None:
                 on_chunk(state, metrics)
+            step = plan[0] + plan[1] * self.sizes.iteration_steps  # the plan's end
         return state, history

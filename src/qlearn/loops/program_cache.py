@@ -24,6 +24,7 @@ XLA releases the GIL while it compiles, and tracing is Python on the other core.
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import functools
 import hashlib
 import importlib
@@ -34,11 +35,14 @@ import pickle
 import sys
 import tempfile
 import threading
+import warnings
 from pathlib import Path
 
 import jax
 import numpy as np
 from jax import export
+
+from qlearn.errors import QlearnWarning
 
 FOLDER = "qlearn-programs"
 
@@ -211,21 +215,49 @@ def _dumps(obj) -> bytes:
     return buffer.getvalue()
 
 
+# A program file is MAGIC, the SHA-256 of the payload, then the payload (the pickled
+# serialised program and its output tree): a damaged file is found before JAX lowers it
+# (a flipped byte in the StableHLO would otherwise fail only at the first call).
+MAGIC = b"qlearn-program-1\n"
+
+
 def _read(path: Path):
+    """(the exported program, its output tree) of ``path``, or (None, None) when there is
+    none; a file that fails its checksum or does not load is deleted with a one-line
+    QlearnWarning, so that the program is traced and compiled again."""
     try:
-        blob, out_tree = pickle.loads(path.read_bytes())
+        data = path.read_bytes()
+    except OSError:  # missing (the usual case) or unreadable: trace
+        return None, None
+    try:
+        payload = data[len(MAGIC) + 32:]
+        if data[:len(MAGIC)] != MAGIC or \
+                hashlib.sha256(payload).digest() != data[len(MAGIC):len(MAGIC) + 32]:
+            raise ValueError("checksum mismatch")
+        blob, out_tree = pickle.loads(payload)
         return export.deserialize(bytearray(blob)), out_tree
-    except Exception:  # missing, truncated, or written by another version: trace again
+    except Exception:  # noqa: BLE001 - damaged, truncated, or another format
+        with contextlib.suppress(OSError):
+            path.unlink()
+        warnings.warn(f"program cache entry {path} was damaged; deleted it, compiling "
+                      f"again", QlearnWarning, stacklevel=2)
         return None, None
 
 
 def _write(path: Path, data: bytes) -> None:
+    """Write ``data`` with its checksum to ``path`` atomically; on an OSError (a
+    read-only or full cache folder) nothing is left behind, not even a partial file: the
+    next run costs a trace, no more."""
+    temp = None
     try:
         with tempfile.NamedTemporaryFile(dir=path.parent, delete=False) as f:
-            f.write(data)
-        os.replace(f.name, path)
-    except OSError:  # a read-only or full cache folder costs the next run a trace only
-        pass
+            temp = f.name
+            f.write(MAGIC + hashlib.sha256(data).digest() + data)
+        os.replace(temp, path)
+    except OSError:
+        if temp is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(temp)
 
 
 def _folder() -> Path | None:

@@ -45,6 +45,10 @@ RUN_ONCE_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0}
 # checkpoint and the progress bar never wait for long: a chunk that neither evaluates nor
 # checkpoints changes nothing in the state but where it stops (resume stays exact).
 MAX_CHUNK_STEPS = 20_000
+# The wall-clock seconds a chunk aims at (``chunk_limit``): a slow env or network (MinAtar,
+# Atari, a loaded machine) gets shorter chunks, so that SIGINT/SIGTERM is answered within
+# about this long plus the checkpoint's write, whatever one env step costs.
+CHUNK_SECONDS = 0.5
 
 
 @dataclass(frozen=True)
@@ -155,18 +159,37 @@ def chunk_plans(train_config, iteration_steps: int, step: int,
     values; the boundaries depend only on the step, so a run resumed at any of them
     continues with the same chunks. The last chunk ends at ``final_step``.
     """
+    plans = []
+    while step < train_config.total_steps:
+        plans.append(next_chunk(train_config, iteration_steps, step, max_chunk_steps))
+        step += plans[-1][1] * iteration_steps
+    return plans
+
+
+def next_chunk(train_config, iteration_steps: int, step: int,
+               max_chunk_steps: int | None = None) -> tuple[int, int, bool]:
+    """The first of ``chunk_plans(train_config, iteration_steps, step, max_chunk_steps)``
+    (``step`` before total_steps)."""
     c, size = train_config, iteration_steps
     max_chunk_steps = MAX_CHUNK_STEPS if max_chunk_steps is None else max_chunk_steps
-    plans = []
-    while step < c.total_steps:
-        end = min([(step // period + 1) * period for period in (
-            c.eval_period, c.checkpoint_period, max_chunk_steps)] + [c.total_steps])
-        new_step = -(-end // size) * size
-        evaluate = new_step // c.eval_period > step // c.eval_period or \
-            new_step >= c.total_steps
-        plans.append((step, (new_step - step) // size, evaluate))
-        step = new_step
-    return plans
+    end = min([(step // period + 1) * period for period in (
+        c.eval_period, c.checkpoint_period, max_chunk_steps)] + [c.total_steps])
+    new_step = -(-end // size) * size
+    evaluate = new_step // c.eval_period > step // c.eval_period or new_step >= c.total_steps
+    return step, (new_step - step) // size, evaluate
+
+
+def chunk_limit(iteration_steps: int, iterations: int, seconds: float,
+                target: float | None = None) -> int:
+    """The ``max_chunk_steps`` for the next chunk after one of ``iterations`` iterations
+    took ``seconds``: as many whole iterations as fit in ``target`` (default
+    ``CHUNK_SECONDS``) at that pace, at least one, at most ``MAX_CHUNK_STEPS``. Where a
+    chunk ends changes no result (see ``MAX_CHUNK_STEPS``), so a pace measured on this
+    machine may set it."""
+    target = CHUNK_SECONDS if target is None else target
+    per_iteration = max(seconds, 1e-9) / max(iterations, 1)
+    fit = int(target / per_iteration) * iteration_steps
+    return int(min(MAX_CHUNK_STEPS, max(iteration_steps, fit)))
 
 
 def crossed(step_before, step_after, period):
