@@ -2,10 +2,12 @@
 included; within 2 s during a chunk, the stop's checkpoint write aside).
 
 Each case starts ``qlearn ...`` in a fresh process, waits until JAX is loaded and then
-``--delay`` more seconds (so that the signal lands while it compiles, or in a chunk),
+a delay more seconds (so that the signal lands while it compiles, or in a chunk),
 sends SIGINT, and measures the seconds until the process has exited. Prints one JSON line
 per try (case, delay, exit status, seconds to exit, the last stderr line) and one per case
-(median and max seconds). A run that writes a checkpoint on the stop includes that write.
+(median and max seconds). A run that writes a checkpoint on the stop includes that write. Cases timed in a chunk
+first run once untimed (interrupted after ``WARM_SECONDS``), so that their programs are
+in the compilation cache and the delays land in training, not in compiling.
 
     python benchmarks/signals.py                        # every case, one try per delay
     python benchmarks/signals.py --cases cold-compile,minatar-chunk --tries 3
@@ -27,14 +29,18 @@ import time
 # case -> (command line after "qlearn", delays after JAX loaded, fresh compilation cache?)
 CASES = {
     "cold-compile": (["train", "--total-steps", "50000"], (0.5, 1.5, 3.0), True),
-    "cartpole-chunk": (["train", "--total-steps", "500000", "--checkpoint-period", "500000"],
+    "cartpole-chunk": (["train", "--total-steps", "2000000", "--checkpoint-period", "500000"],
                        (6.0, 8.0, 10.0), False),
     "minatar-chunk": (["train", "--env", "Breakout-MinAtar", "--total-steps", "100000",
                        "--buffer-size", "10000"], (12.0, 16.0, 20.0), False),
+    "compare": (["compare", "--learning-rate", "1e-3,5e-4", "--seeds", "2", "--total-steps",
+                 "30000"], (1.0, 5.0, 10.0, 14.0), False),
     "tabular": (["tabular", "--env", "GridWorld-10x10", "--total-steps", "2000000"],
                 (0.5, 1.5, 3.0), False),
     "gridworld": (["gridworld", "--episodes", "2000"], (0.5, 1.5, 3.0), False),
 }
+
+WARM_SECONDS = 30.0
 
 
 def _loaded(pid: int) -> bool:
@@ -76,6 +82,8 @@ def main() -> None:
     args = parser.parse_args()
     for case in args.cases.split(","):
         argv, delays, cold = CASES[case]
+        if not cold:
+            one(argv, WARM_SECONDS, cold)  # fills the compilation cache
         times = []
         for delay in delays:
             for _ in range(args.tries):
