@@ -10,7 +10,7 @@ import importlib
 
 from qlearn._version import __version__  # noqa: F401
 
-_EXPORTS = {"ConfigError": "qlearn.errors", "DQNConfig": "qlearn.agents.configs",
+_EXPORTS = {"ConfigError": "qlearn.errors", "StopTraining": "qlearn.errors", "DQNConfig": "qlearn.agents.configs",
             "PQNConfig": "qlearn.agents.configs", "QTOptConfig": "qlearn.agents.configs",
             "QRDQNConfig": "qlearn.agents.quantile_configs",
             "IQNConfig": "qlearn.agents.quantile_configs",

@@ -28,6 +28,7 @@ from qlearn.experiment.compare import run_compare as compare
 from qlearn.experiment.compile_cache import enable_compilation_cache
 from qlearn.experiment.configs import make_configs
 from qlearn.experiment.driver import claim, drive, resume, run_trial
+from qlearn.experiment.early_stop import StopRule
 from qlearn.experiment.results import CHECKPOINTS, TrainResult, load, load_params
 from qlearn.experiment.run_folder import check_output_path, config_dict
 from qlearn.experiment.sweep_run import SweepResult, run_sweep as sweep
@@ -44,8 +45,9 @@ __all__ = ["CHECKPOINTS", "SweepResult", "TrainConfig", "TrainResult", "collect"
 
 def train(config=None, *, env: str = "CartPole-v1", seeds: int = 1,
           out: str | Path | None = None, progress: bool = False, tensorboard: bool = True,
-          on_chunk: Callable[[list[dict]], None] | None = None, distributed: str = "",
-          train_config: TrainConfig | None = None, **train_options) -> TrainResult:
+          on_chunk: Callable[[list[dict]], bool | None] | None = None, distributed: str = "",
+          train_config: TrainConfig | None = None, stop_at_return: float | None = None,
+          stop_patience: int = 1, **train_options) -> TrainResult:
     """Train any algorithm (``qlearn algos``: DQN, QR-DQN, IQN, PQN, QT-Opt): on a
     JAX-native environment, one vmapped program for all seeds; on a Gymnasium one
     (``loop="host"``, or any id gymnax does not know), the host loop, one seed.
@@ -67,7 +69,9 @@ def train(config=None, *, env: str = "CartPole-v1", seeds: int = 1,
         writes nothing.
       progress: show a progress bar on stderr.
       tensorboard: write TensorBoard event files into the run folder.
-      on_chunk: called with the new metrics rows after every evaluation.
+      on_chunk: called with the new metrics rows after every evaluation; returning False
+        or raising ``qlearn.StopTraining`` ends the run early, cleanly (a checkpoint and
+        the final files, the reason in RUN/stopped.json and ``stopped_early``).
       distributed: "" (one process) or "apex": distributed actors, a replay service and
         one learner on Ray (``qlearn.distributed.apex``; needs ``qlearn[ray]``), for
         host-loop envs; its options are the ``ApexConfig`` fields (num_actors,
@@ -76,6 +80,9 @@ def train(config=None, *, env: str = "CartPole-v1", seeds: int = 1,
       train_config: an already resolved ``TrainConfig`` (with ``config``, from
         ``make_configs``); then ``env``, ``seeds`` and other options are not resolved
         again and must not be given.
+      stop_at_return, stop_patience: end the run once ``stop_patience`` evaluations in a
+        row average at least ``stop_at_return`` (mean over seeds); recorded in
+        config.json, so a resumed run keeps the rule.
       **train_options: any other ``TrainConfig`` field (total_steps, num_envs, loop,
         preset, ...) or agent config field (they replace those of ``config``).
     Returns:
@@ -85,6 +92,9 @@ def train(config=None, *, env: str = "CartPole-v1", seeds: int = 1,
       TrainingInterrupted: SIGINT/SIGTERM arrived (a checkpoint was written first).
       TrainingDiverged: NaN or inf in the loss, Q-values or parameters.
     """
+    stop_rule = None if stop_at_return is None else StopRule(stop_at_return, stop_patience)
+    if stop_rule is not None:
+        stop_rule.validate()
     apex_config = None
     if distributed:
         from qlearn.distributed import apex
@@ -108,15 +118,18 @@ def train(config=None, *, env: str = "CartPole-v1", seeds: int = 1,
     else:
         select.validate(config, train_config)
     run = config_dict(algo_name(config), config, train_config)
+    stop = {} if stop_rule is None else {"stop": dataclasses.asdict(stop_rule)}
     if apex_config is None:
-        with claim(out, run):  # a folder holding another run is refused before building
+        # a folder holding another run is refused before anything is built
+        with claim(out, {**run, **stop}):
             return drive(select.make_trainer(config, train_config), out, progress,
-                         tensorboard, on_chunk)
+                         tensorboard, on_chunk, stop_rule=stop_rule)
     extra = {"distributed": {"kind": "apex", **dataclasses.asdict(apex_config)}}
-    with claim(out, {**run, **extra}):
+    with claim(out, {**run, **extra, **stop}):
         trainer = apex.make_trainer(config, train_config, apex_config)
         try:
-            return drive(trainer, out, progress, tensorboard, on_chunk, extra_config=extra)
+            return drive(trainer, out, progress, tensorboard, on_chunk, extra_config=extra,
+                         stop_rule=stop_rule)
         finally:
             trainer.close()
 

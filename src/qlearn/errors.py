@@ -83,6 +83,12 @@ class TrainingInterrupted(Exception):
         super().__init__(f"interrupted by signal {signum} at step {step}")
 
 
+class StopTraining(Exception):
+    """Raised by a run's ``on_chunk`` callback to end the run early and cleanly: a
+    checkpoint and the final files are written as at the planned end (returning False
+    does the same). Its message, if any, is recorded as the reason."""
+
+
 class TrainingDiverged(Exception):
     """A NaN or infinity in the loss, the Q-values or the parameters.
 

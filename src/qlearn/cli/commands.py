@@ -60,6 +60,13 @@ def add_parsers(sub, algo: str = "dqn") -> None:
     train.add_argument("--out", type=parse_path, default=None,
                        help="run folder (default: runs/dqn-ENV-TIMESTAMP)")
     train.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    train.add_argument("--stop-at-return", dest="stop_at_return", type=float, default=None,
+                       metavar="R", help="end the run once --stop-patience evaluations in "
+                       "a row average at least R (mean over seeds), with a checkpoint and "
+                       "the final files (default: run to --total-steps)")
+    train.add_argument("--stop-patience", dest="stop_patience", type=int, default=None,
+                       metavar="K", help="evaluations in a row for --stop-at-return "
+                       "(default: 1)")
     train.add_argument("--resume", type=parse_path, default=None, metavar="RUN",
                        help="continue RUN from its newest checkpoint (no other config flags)")
     train.add_argument("--distributed", choices=("apex",), default=None,
@@ -166,7 +173,14 @@ def _cmd_train(args) -> int:
     if apex_fields and args.distributed is None:
         field = sorted(apex_fields)[0]
         raise ConfigError(field, apex_fields[field], "needs --distributed apex")
+    if args.stop_patience is not None and args.stop_at_return is None:
+        raise ConfigError("stop_patience", args.stop_patience, "needs --stop-at-return")
+    stopping = {} if args.stop_at_return is None else dict(
+        stop_at_return=args.stop_at_return, stop_patience=args.stop_patience or 1)
     if args.resume is not None:
+        if stopping:
+            raise ConfigError("stop_at_return", args.stop_at_return, "cannot be combined "
+                              "with --resume (a run resumes with its own config.json)")
         if args.distributed is not None:
             raise ConfigError("distributed", args.distributed, "cannot be combined with "
                               "--resume (a run resumes with its own config.json)")
@@ -210,7 +224,7 @@ def _cmd_train(args) -> int:
             else {}
         # the configs resolved above are trained as they are (not resolved again)
         result = api.train(agent_config, train_config=train_config, out=out,
-                           progress=not args.no_progress, **distributed)
+                           progress=not args.no_progress, **distributed, **stopping)
     except TrainingInterrupted as stopped:
         return _interrupted(stopped, out)
     return _report(result, out)
@@ -253,6 +267,8 @@ def _report(result, out: Path) -> int:
             best[r["seed"]] = max(best.get(r["seed"], -float("inf")), r["eval_return_mean"])
     best_mean = sum(best.values()) / max(1, len(best))
     seeds = f" (mean of {len(last)} seeds)" if len(last) > 1 else ""
+    if result.stopped_early:
+        seeds += f", stopped early: {result.stopped_early}"
     print(f"final greedy return {mean:.1f} at step {int(last[0]['step'])}{seeds}; best "
           f"{best_mean:.1f}, its parameters in {out / CHECKPOINTS['best']}; run folder: {out}")
     return 0

@@ -32,9 +32,10 @@ import numpy as np
 from qlearn.agents.registry import algo_name
 from qlearn.errors import (CorruptFileError, QlearnWarning, RunFolderError, RunWriteError,
                            TrainingDiverged, TrainingInterrupted, os_error_message)
-from qlearn.experiment import checkpoint, interrupts
+from qlearn.experiment import checkpoint, early_stop, interrupts
 from qlearn.experiment.clock import process_seconds
 from qlearn.experiment.configs import comparable, configs_from_dict
+from qlearn.experiment.early_stop import StopRule
 from qlearn.experiment.preflight import check_memory, warn_cannot_learn
 from qlearn.experiment.progress import ProgressBar
 from qlearn.experiment.results import TrainResult, is_finished, write_final
@@ -157,7 +158,13 @@ def load_state(trainer, path, refusal: str, data: bytes | None = None):
     tree, header = checkpoint.load(path, trainer.state_template(folder), data)
     expected = {**config_dict(algo_name(trainer.agent_config), trainer.agent_config,
                               trainer.train_config), **trainer.extra_config}
-    if header.get("kind") != "run" or comparable(header.get("config")) != comparable(expected):
+
+    def state_config(data):  # what the state depends on (a stop rule does not change it)
+        data = comparable(data) if isinstance(data, dict) else None
+        return data if data is None else {k: v for k, v in data.items() if k != "stop"}
+
+    if header.get("kind") != "run" or state_config(header.get("config")) != \
+            state_config(expected):
         raise RunFolderError(f"{path}: checkpoint was written for another configuration; "
                              f"{refusal}")
     return trainer.restore_state(tree, folder), header
@@ -167,7 +174,7 @@ def drive(trainer, out=None, progress: bool = False, tensorboard: bool = True,
           on_chunk: Callable[[list[dict]], None] | None = None, state=None, rows=None,
           wall_offset: float = 0.0, checkpoint_sink=None, handle_signals: bool = True,
           extra_config: dict | None = None, resuming: bool = False,
-          resumed_from=None) -> TrainResult:
+          resumed_from=None, stop_rule: StopRule | None = None) -> TrainResult:
     """Run ``trainer`` to its end and own everything around it.
 
     Args:
@@ -175,7 +182,8 @@ def drive(trainer, out=None, progress: bool = False, tensorboard: bool = True,
       out: run folder to write, or None (nothing written).
       progress: show a progress bar on stderr.
       tensorboard: write TensorBoard event files into the run folder.
-      on_chunk: called with the new metrics rows after every evaluation.
+      on_chunk: called with the new metrics rows after every evaluation; returning
+        False (or raising StopTraining) ends the run early (``early_stop``).
       state, rows, wall_offset: where a resumed run continues from (its checkpoint's
         state, metrics rows and wall-clock seconds).
       checkpoint_sink: ``(step, data)``: also given every full checkpoint's file bytes.
@@ -185,6 +193,8 @@ def drive(trainer, out=None, progress: bool = False, tensorboard: bool = True,
         run is refused.
       resumed_from: the checkpoint file ``state`` came from (named if the run diverges
         before writing another).
+      stop_rule: end the run once an evaluation return is reached (``early_stop``); it
+        is recorded in config.json.
     Returns:
       TrainResult.
     Raises:
@@ -200,18 +210,29 @@ def drive(trainer, out=None, progress: bool = False, tensorboard: bool = True,
     if out is None:
         return _drive(trainer, None, progress, tensorboard, on_chunk, state, rows,
                       wall_offset, checkpoint_sink, handle_signals, extra_config,
-                      resuming, resumed_from)
+                      resuming, resumed_from, stop_rule)
     fresh = state is None and not resuming
-    with claim(out, run_config(trainer, extra_config) if fresh else None):
+    with claim(out, run_config(trainer, extra_config, stop_rule) if fresh else None):
         return _drive(trainer, out, progress, tensorboard, on_chunk, state, rows,
                       wall_offset, checkpoint_sink, handle_signals, extra_config,
-                      resuming, resumed_from)
+                      resuming, resumed_from, stop_rule)
 
 
-def run_config(trainer, extra_config: dict | None = None) -> dict:
+class _EndedEarly(Exception):
+    """A stop rule or the caller ended the run at ``step`` (checkpoint written)."""
+
+    def __init__(self, state, step: int):
+        super().__init__(step)
+        self.state, self.step = state, step
+
+
+def run_config(trainer, extra_config: dict | None = None,
+               stop_rule: StopRule | None = None) -> dict:
     """What a trainer's run folder's config.json holds."""
+    stop = {} if stop_rule is None else {"stop": dataclasses.asdict(stop_rule)}
     return {**config_dict(algo_name(trainer.agent_config), trainer.agent_config,
-                          trainer.train_config), **(extra_config or trainer.extra_config)}
+                          trainer.train_config), **(extra_config or trainer.extra_config),
+            **stop}
 
 
 @contextlib.contextmanager
@@ -247,12 +268,13 @@ def _left_unstarted(out: Path, config: dict) -> bool:
 
 
 def _drive(trainer, out, progress, tensorboard, on_chunk, state, rows, wall_offset,
-           checkpoint_sink, handle_signals, extra_config, resuming, resumed_from):
+           checkpoint_sink, handle_signals, extra_config, resuming, resumed_from,
+           stop_rule):
     """``drive``, its folder (if any) held."""
     agent_config, train_config = trainer.agent_config, trainer.train_config
     if state is None and not resuming:
         warn_cannot_learn(agent_config, train_config)
-    config = run_config(trainer, extra_config)
+    config = run_config(trainer, extra_config, stop_rule)
     out = Path(out) if out is not None else None
     writer = RunWriter(out, config, tensorboard, rows) if out is not None else None
     rows = list(rows or [])
@@ -260,6 +282,7 @@ def _drive(trainer, out, progress, tensorboard, on_chunk, state, rows, wall_offs
     saved = {"step": 0 if state is None else int(jax.device_get(trainer.view(state).step)[0]),
              "path": None if resumed_from is None else Path(resumed_from)}
     stop = StopRequest(handle_signals, saved["step"], saved["path"])
+    watch = early_stop.Watch(stop_rule, on_chunk, rows)
     checkpointing = out is not None or checkpoint_sink is not None
 
     def record(state, metrics):
@@ -273,12 +296,12 @@ def _drive(trainer, out, progress, tensorboard, on_chunk, state, rows, wall_offs
                 writer.append(new)
             if bar is not None:
                 bar.update(step, float(np.nanmean(metrics["eval_return_mean"])))
-            if on_chunk is not None:
-                on_chunk(new)
+            watch.evaluated(new)
         skeleton.check_finite(metrics, step, saved["path"])
         period = train_config.checkpoint_period
         due = skeleton.crossed(saved["step"], step, period) or step >= trainer.final_step
-        if checkpointing and (due or stop.signum is not None):
+        ending = stop.signum is not None or watch.reason is not None
+        if checkpointing and (due or ending):
             header = {"kind": "run", "config": config, "step": step, "rows": rows,
                       "wall_s": wall}
             # a loop that cannot resume keeps what it can: parameters and best parameters
@@ -293,18 +316,25 @@ def _drive(trainer, out, progress, tensorboard, on_chunk, state, rows, wall_offs
             saved["step"] = step
         if stop.signum is not None:
             raise TrainingInterrupted(stop.signum, step, saved["path"] if out else None)
+        if watch.reason is not None:
+            raise _EndedEarly(state, step)
 
     try:
         with bar or contextlib.nullcontext(), stop:
             try:
                 state, _ = trainer.run(record, state=state)
+            except _EndedEarly as ended:
+                state = ended.state
+                if out is not None:
+                    early_stop.write_stopped(out, ended.step, watch.reason)
             except TrainingDiverged as error:  # named with the values to change
                 fields = dataclasses.asdict(agent_config)
                 raise error.with_settings({name: fields[name] for name in _DIVERGENCE_FIELDS
                                            if name in fields}) from None
         view = trainer.view(state)
         params, best_params = jax.device_get((view.agent.params, view.book.best_params))
-        result = TrainResult(agent_config, train_config, rows, params, best_params, out)
+        result = TrainResult(agent_config, train_config, rows, params, best_params, out,
+                             stopped_early=watch.reason)
         if out is not None:
             write_final(out, result)
     except OSError as error:
@@ -324,6 +354,12 @@ def resume(run_dir: str | Path, progress: bool = False, tensorboard: bool = True
     run_dir = Path(run_dir)
     config = read_config(run_dir)
     agent_config, train_config = configs_from_dict(config, run_dir)
+    rule = early_stop.rule_from_config(config)
+    stopped = early_stop.read_stopped(run_dir)
+    if stopped is not None:
+        raise RunFolderError(f"{run_dir}: stopped early at step {stopped['step']} "
+                             f"({stopped['reason']}); nothing to resume: train a new run to "
+                             f"go further")
     with hold(run_dir):  # before anything is built: a folder in use is refused at once
         if "distributed" in config:  # an Ape-X run: its actors and shards start again
             from qlearn.distributed import apex
@@ -336,7 +372,8 @@ def resume(run_dir: str | Path, progress: bool = False, tensorboard: bool = True
             found = checkpoint_files(run_dir)
             if not found and not is_finished(run_dir):
                 # it stopped before its first checkpoint: start it as a fresh run would
-                return drive(trainer, run_dir, progress, tensorboard, on_chunk, resuming=True)
+                return drive(trainer, run_dir, progress, tensorboard, on_chunk, resuming=True,
+                             stop_rule=rule)
             if not trainer.resumable:
                 raise RunFolderError(f"{run_dir}: runs of {type(trainer).__name__} cannot "
                                      f"resume; start a new run")
@@ -348,7 +385,7 @@ def resume(run_dir: str | Path, progress: bool = False, tensorboard: bool = True
             path, (state, header) = loaded
             return drive(trainer, run_dir, progress, tensorboard, on_chunk, state=state,
                          rows=header["rows"], wall_offset=header["wall_s"], resuming=True,
-                         resumed_from=path)
+                         resumed_from=path, stop_rule=rule)
         finally:
             trainer.close()
 

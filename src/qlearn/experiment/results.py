@@ -14,7 +14,7 @@ import numpy as np
 
 from qlearn.agents.algorithms import algo_name, algorithm
 from qlearn.errors import ConfigError, CorruptFileError, QlearnWarning, RunFolderError
-from qlearn.experiment import checkpoint, plots
+from qlearn.experiment import checkpoint, early_stop, plots
 from qlearn.experiment.configs import comparable, configs_from_dict
 from qlearn.experiment.run_folder import config_dict, read_config, read_metrics
 from qlearn.loops import select
@@ -34,6 +34,8 @@ class TrainResult:
       params: final online-network parameters of every seed, stacked on axis 0.
       best_params: the parameters of each seed's best greedy evaluation.
       run_dir: the run folder, or None when nothing was written.
+      stopped_early: why the run ended before total_steps (``qlearn.experiment.early_stop``),
+        or None when it ran to the end.
     """
 
     agent_config: Any  # DQNConfig or QTOptConfig
@@ -42,6 +44,7 @@ class TrainResult:
     params: Any
     best_params: Any
     run_dir: Path | None = None
+    stopped_early: str | None = None
 
     def policy(self, seed: int = 0, which: str = "final", key=None) -> Callable:
         """A jitted greedy policy for one seed, in NumPy as Gymnasium's ``step`` takes it:
@@ -182,5 +185,7 @@ def load(run_dir: str | Path) -> TrainResult:
     template = trainer.params_template()
     loaded = {which: _read_params(run_dir, which, template, config)
               for which in ("final", "best")}
+    stopped = early_stop.read_stopped(run_dir)
     return TrainResult(agent_config, train_config, read_metrics(run_dir), loaded["final"],
-                       loaded["best"], run_dir)
+                       loaded["best"], run_dir,
+                       stopped_early=None if stopped is None else stopped["reason"])
