@@ -162,3 +162,21 @@ def test_the_docs_tables_of_algorithms_and_refusals_are_the_code_s():
         assert make_tables.render(text, name, table) == text, f"run docs/make_tables.py ({name})"
     assert refusals.markdown() in (DOCS / "guide" / "options.md").read_text()
     assert algorithms.markdown() in (DOCS / "howto" / "choose-algorithm.md").read_text()
+
+
+@pytest.mark.unit
+def test_qlearn_envs_lists_every_known_id_once_with_its_preset(run_cli):
+    from qlearn.cli import catalog
+    from qlearn.envs import probes, registry
+
+    code, out, _ = run_cli(["envs"])
+    assert code == 0
+    listed = [line.split()[0] for line in out.splitlines() if line.startswith("  ")]
+    native = [i for title, loop, ids in catalog._families() if loop == "jax_native"
+              for i in ids]
+    assert sorted(native) == sorted(registry.known_ids()) and len(set(native)) == len(native)
+    assert tuple(probes.PROBES) == catalog._PROBES
+    assert set(native) <= set(listed)
+    rows = [line.split() for line in out.splitlines()]
+    assert ["Acrobot-v1", "preset", "acrobot"] in rows and ["CartPole-v1"] in rows
+    assert ["ALE/Breakout-v5", "preset", "atari-nature"] in rows

@@ -1,6 +1,6 @@
 """The ``qlearn`` command: train, collect, compare, sweep, demo, evaluate, plot
-(``qlearn.cli.commands``), tabular and gridworld (``qlearn.cli.tabular``), algos and
-presets (``qlearn.cli.catalog``).
+(``qlearn.cli.commands``), tabular and gridworld (``qlearn.cli.tabular``), algos, presets
+and envs (``qlearn.cli.catalog``).
 
 Every command's flags come from one machinery (``qlearn.cli.flags``). Handlers return an
 exit status: bad input (a ConfigError, printed as ``--flag=value: allowed``; a folder,

@@ -1,6 +1,7 @@
-"""The listing commands of ``qlearn``: ``algos`` (the registry's rows) and ``presets``
-(every preset, its algorithm and what it is for). They read the registry and the presets
-only, so they start without JAX."""
+"""The listing commands of ``qlearn``: ``algos`` (the registry's rows), ``presets`` (every
+preset, its algorithm and what it is for) and ``envs`` (the environment ids by family,
+their loop and the preset each takes). They read the registry, the presets and the id
+tables only, so they start without JAX."""
 
 from __future__ import annotations
 
@@ -13,6 +14,9 @@ def add_parsers(sub) -> None:
     sub.add_parser("presets", help="list the presets (--preset NAME)",
                    description="Every preset: its algorithm and what it is for. A preset "
                                "sets a paper's or a task's values; flags override them.")
+    sub.add_parser("envs", help="list the environment ids (--env ID)",
+                   description="The environment ids qlearn knows, by family, with the loop "
+                               "that steps them and the preset --env picks for DQN.")
 
 
 def _cmd_algos(args) -> int:
@@ -36,4 +40,48 @@ def _cmd_presets(args) -> int:
     return 0
 
 
-HANDLERS = {"algos": _cmd_algos, "presets": _cmd_presets}
+# Families of ``qlearn envs``: title, the loop that steps them, and how to find the ids.
+# Every id of gymnax's table appears once: MinAtar's, classic control's, then the rest.
+_CLASSIC = ("CartPole-v1", "Pendulum-v1", "Acrobot-v1", "MountainCar-v0",
+            "MountainCarContinuous-v0")
+
+
+def _families() -> list[tuple[str, str, list[str]]]:
+    from qlearn.envs.gymnax_modules import BUILTIN
+    from qlearn.envs.tabular_ids import TABULAR_ALIASES, tabular_ids
+
+    minatar = [i for i in BUILTIN if i.endswith("-MinAtar")]
+    other = [i for i in BUILTIN if i not in minatar and i not in _CLASSIC
+             and i != "MNISTBandit-bsuite"]
+    return [
+        ("classic control (gymnax)", "jax_native", list(_CLASSIC)),
+        ("MinAtar (gymnax)", "jax_native", minatar),
+        ("bsuite and misc (gymnax)", "jax_native", other),
+        ("probes with known Q-values (qlearn)", "jax_native", list(_PROBES)),
+        ("tabular models (qlearn; also qlearn tabular; -coords: (row, col) observations, "
+         "else one-hot)", "jax_native",
+         [i for i in tabular_ids() if i not in TABULAR_ALIASES]),
+        ("Atari (ale-py): any ALE id, e.g.", "host", ["ALE/Breakout-v5", "ALE/Pong-v5"]),
+        ("Gymnasium: any registered id, e.g.", "host", ["LunarLander-v3", "Taxi-v3"]),
+    ]
+
+
+# the probe ids (``qlearn.envs.probes.PROBES``, which imports JAX to build them)
+_PROBES = ("Probe-Constant", "Probe-RewardByObs", "Probe-TwoStep", "Probe-RewardByAction",
+           "Probe-TimeLimit", "Probe-Terminate5", "Probe-OffPolicy", "MaximizationBias",
+           "Probe-ContinuousTwoStep")
+
+
+def _cmd_envs(args) -> int:
+    from qlearn import presets
+
+    for title, loop, ids in _families():
+        print(f"{title} [{loop} loop]")
+        width = max(len(i) for i in ids)
+        for env_id in ids:
+            preset = presets.for_env(env_id, "dqn")
+            print(f"  {env_id:<{width}}  preset {preset}" if preset else f"  {env_id}")
+    return 0
+
+
+HANDLERS = {"algos": _cmd_algos, "presets": _cmd_presets, "envs": _cmd_envs}
