@@ -140,6 +140,10 @@ def test_short_run_writes_a_complete_run_folder(tmp_path, run_cli):
     code, _, err = run_cli(["plot", out, out, "--out", figure])
     assert code == 0, err
     assert figure.stat().st_size > 1000
+    code, stdout, err = run_cli(["plot", out])  # default: into the first run's folder
+    assert code == 0 and stdout.strip() == f"wrote {out / 'learning_curves.png'}", err
+    from qlearn.cli import commands
+    assert commands._plot_title([out, out]) == "DQN on CartPole-v1"
 
     code, _, err = run_cli(["train", "--out", out])
     assert code == 2

@@ -152,10 +152,20 @@ def add_parsers(sub, algo: str = "dqn") -> None:
                           metavar="PATH", help="also write a video of one greedy episode "
                           "(.mp4 or .gif; default RUN/video.mp4)")
 
-    plot = sub.add_parser("plot", help="overlay learning curves of runs")
-    plot.add_argument("runs", type=parse_path, nargs="+")
-    plot.add_argument("--metric", default="eval_return_mean")
-    plot.add_argument("--out", type=parse_path, default=Path("learning_curves.png"))
+    from qlearn.experiment.run_folder import METRIC_COLUMNS
+
+    plot = sub.add_parser("plot", help="overlay learning curves of runs",
+                          description="One curve per run folder (the mean over its seeds, "
+                          "a band from min to max), labelled by the folder's name, titled "
+                          "with the runs' algorithms and envs.")
+    plot.add_argument("runs", type=parse_path, nargs="+", metavar="RUN",
+                      help="run folders (train, tabular, a sweep's or compare's runs/*)")
+    plot.add_argument("--metric", default="eval_return_mean",
+                      help=f"the metrics.csv column to draw: one of "
+                           f"{', '.join(METRIC_COLUMNS[2:])} (default: eval_return_mean)")
+    plot.add_argument("--out", type=parse_path, default=None, metavar="FILE",
+                      help="figure file, .png, .pdf or .svg (default: "
+                           "RUN/learning_curves.png of the first RUN)")
 
 
 def _cmd_train(args) -> int:
@@ -388,21 +398,41 @@ def _cmd_plot(args) -> int:
 
     if args.metric not in METRIC_COLUMNS[2:]:
         raise ConfigError("metric", args.metric, f"allowed: {', '.join(METRIC_COLUMNS[2:])}")
-    for path in (*args.runs, args.out):
+    out = args.out if args.out is not None else Path(args.runs[0]) / "learning_curves.png"
+    for path in (*args.runs, out):
         try:
             str(path).encode("utf-8")
         except UnicodeEncodeError:  # a name of bytes that are not UTF-8 (surrogates)
             raise RunFolderError(f"{str(path)!r}: the name is not UTF-8 text, which a "
                                  f"figure cannot show; rename it") from None
-    plots.check_figure_path(args.out)
-    runs = {str(run): read_metrics(run) for run in args.runs}
-    for run, rows in runs.items():
+    plots.check_figure_path(out)
+    names = [Path(run).name or str(run) for run in args.runs]
+    labels = names if len(set(names)) == len(names) else [str(run) for run in args.runs]
+    runs = {label: read_metrics(run) for label, run in zip(labels, args.runs)}
+    for run, rows in zip(args.runs, runs.values()):
         if not rows:
             raise RunFolderError(f"{run}: no metrics rows yet (the run has not evaluated); "
                                  f"nothing to plot")
-    path = plots.learning_curves(runs, args.out, column=args.metric)
+    path = plots.learning_curves(runs, out, column=args.metric,
+                                 title=_plot_title(args.runs))
     print(f"wrote {path}")
     return 0
+
+
+def _plot_title(runs) -> str:
+    """"<algorithm> on <env>" for each different pair among the runs' config.json."""
+    from qlearn.agents.algorithms import ALGORITHMS
+    from qlearn.experiment.run_folder import read_config
+
+    pairs = []
+    for run in runs:
+        config = read_config(run)
+        algo = config.get("algo", "?")
+        title = ALGORITHMS[algo].title if algo in ALGORITHMS else str(algo)
+        env = config.get("train", {}).get("env") or config.get("env", "?")
+        if f"{title} on {env}" not in pairs:
+            pairs.append(f"{title} on {env}")
+    return "; ".join(pairs[:3]) + ("; ..." if len(pairs) > 3 else "")
 
 
 HANDLERS = {"train": _cmd_train, "collect": _cmd_collect, "compare": _cmd_compare,
