@@ -1,11 +1,14 @@
 """Ending a run early on purpose (issue #39, item 5): on_chunk returning False or raising
 StopTraining, and --stop-at-return / --stop-patience; the folder says so, resume refuses,
-and a resumed run keeps its rule and its streak."""
+and a resumed run keeps its rule and its streak. And an in-memory result saved as a run
+folder (item 3)."""
 
 import json
 import os
 import signal
 
+import jax
+import numpy as np
 import pytest
 
 import qlearn
@@ -100,3 +103,22 @@ def test_stop_flags_on_the_command_line(tmp_path, run_cli):
     code, _, err = run_cli(["train", "--resume", tmp_path / "a", "--stop-at-return", "1"])
     assert code == 2 and "cannot be combined with --resume" in err
     assert not (tmp_path / "a").exists()
+
+
+def test_an_in_memory_result_saves_as_a_run_folder_load_and_evaluate_read(tmp_path, run_cli):
+    result = qlearn.train(AGENT, **TRAIN)  # out=None: nothing written
+    saved = result.save(tmp_path / "saved")
+    assert saved.run_dir == tmp_path / "saved" and result.run_dir is None
+    loaded = qlearn.load(tmp_path / "saved")
+    for column in ("step", "seed", "eval_return_mean", "avg_max_q"):
+        assert [r[column] for r in loaded.metrics] == \
+            pytest.approx([r[column] for r in result.metrics]), column
+    for a, b in zip(jax.tree.leaves(loaded.params), jax.tree.leaves(result.params)):
+        np.testing.assert_array_equal(a, b)
+    obs = np.zeros(4, np.float32)
+    assert loaded.policy()(obs) == result.policy()(obs)
+    assert isinstance(loaded.policy()(obs), int)
+    code, _, err = run_cli(["evaluate", tmp_path / "saved", "--episodes", "1"])
+    assert code == 0, err
+    with pytest.raises(RunFolderError, match="already holds a run"):
+        result.save(tmp_path / "saved")

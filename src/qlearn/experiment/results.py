@@ -76,6 +76,32 @@ class TrainResult:
 
         return act
 
+    def save(self, path) -> "TrainResult":
+        """Write this result as a run folder at ``path`` (config.json, metrics.csv, the
+        final and best parameters, the learning curve), for a run trained with
+        ``out=None``; ``load``, ``evaluate`` and ``plot`` read it like any other. It holds
+        no checkpoint, so it cannot be resumed. Returns the result with ``run_dir`` set.
+
+        Raises:
+          ConfigError: ``path`` cannot be created; RunFolderError: it already holds a
+            run or another process writes it.
+        """
+        from qlearn.experiment.run_folder import RunWriter, check_output_path, hold
+
+        path = check_output_path(path)
+        config = config_dict(algo_name(self.agent_config), self.agent_config,
+                             self.train_config)
+        with hold(path):
+            if (path / "config.json").exists():
+                raise RunFolderError(f"{path}: already holds a run; choose another folder")
+            RunWriter(path, config, tensorboard=False, rows=self.metrics).close()
+            saved = dataclasses.replace(self, run_dir=path)
+            write_final(path, saved)
+            if self.stopped_early:
+                early_stop.write_stopped(path, int(max(r["step"] for r in self.metrics)),
+                                         self.stopped_early)
+        return saved
+
     def chosen_params(self, which: str):
         """The "final" or the "best" parameters (stacked over seeds)."""
         if which not in CHECKPOINTS:
