@@ -56,13 +56,14 @@ def env_factory(env, repeat_action_probability: float = 0.0,
                           f"allowed: {', '.join(atari.BACKENDS)}")
     if callable(env) and not isinstance(env, str):
         return env
+    gym_id = import_module_of(env)
     if atari.is_atari(env):
         try:
             atari.register()
         except ImportError:
             raise ConfigError("env", env, "needs ale-py (pip install ale-py)") from None
     try:
-        gym.spec(env)
+        gym.spec(gym_id)
     except (gym.error.Error, TypeError):
         from qlearn.envs import registry
 
@@ -73,13 +74,33 @@ def env_factory(env, repeat_action_probability: float = 0.0,
     if repeat_action_probability > 0:
         raise ConfigError("repeat_action_probability", repeat_action_probability,
                           "is supported on gymnax and Atari ids only; must be 0 here")
-    return lambda: _make(env, render_mode)
+    return lambda: _make(gym_id, render_mode)
+
+
+def import_module_of(env_id: str) -> str:
+    """The Gymnasium id of ``env_id`` in ``module:Id`` form (as ``gym.make`` reads it),
+    after importing ``module`` (which registers the id); other ids unchanged. A module
+    that cannot be imported is a one-line ConfigError naming it."""
+    import importlib
+
+    module, sep, name = env_id.partition(":")
+    if not sep or "/" in module:
+        return env_id
+    try:
+        importlib.import_module(module)
+    except ImportError as error:
+        raise ConfigError("env", env_id, f"its module {module!r} cannot be imported "
+                          f"({error})") from None
+    return name
 
 
 def _make(env_id: str, render_mode: str | None) -> gym.Env:
-    """``gym.make``, with a missing optional package (Box2D, MuJoCo) as a ConfigError."""
+    """``gym.make``, with a missing optional package (Box2D, MuJoCo) as a ConfigError;
+    ``render_mode`` is passed only when rendering (an env whose constructor takes no
+    ``render_mode`` is built as ``gym.make(id)`` would)."""
     try:
-        return gym.make(env_id, render_mode=render_mode)
+        return gym.make(env_id, **({} if render_mode is None else
+                                   {"render_mode": render_mode}))
     except gym.error.DependencyNotInstalled as error:
         extra = " (qlearn's extra: pip install 'qlearn[box2d]')" if "box2d" in str(
             error).lower() else ""
