@@ -102,6 +102,12 @@ def test_flag_help_is_the_field_description_and_its_default(run_cli):
     assert exploration.startswith('"epsilon_greedy" (greedy w.p. 1-eps')
     assert f"--exploration STR {exploration} (default: epsilon_greedy)" in text
     assert f"--seeds INT {field_docs(TrainConfig)['num_seeds']} (default: 1)" in text
+    plain = field_docs(TrainConfig)["loop"].replace("``", "")
+    assert "``" in field_docs(TrainConfig)["loop"] and f"--loop STR {plain}" in text
+    for argv in (["train", "--algo", "pqn"], ["train", "--algo", "qt_opt"], ["compare"],
+                 ["tabular"], ["sweep"]):
+        code, stdout, _ = run_cli([*argv, "--help"])
+        assert code == 0 and "``" not in stdout, argv  # plain text, no reST markup
 
 
 def test_short_run_writes_a_complete_run_folder(tmp_path, run_cli):

@@ -160,7 +160,7 @@ def add_config_flags(parser: argparse.ArgumentParser, cls, skip=(), as_lists=Fal
         default = f.default
         item = (types or {}).get(f.name) or _item_parser(default)
         shown = (shown_defaults or {}).get(f.name, default)
-        text = f"{docs[f.name]} " if f.name in docs else ""
+        text = f"{_plain(docs[f.name])} " if f.name in docs else ""
         kwargs = dict(dest=f.name, default=None, metavar=_metavar(item),
                       help=f"{text}(default: {shown})".replace("%", "%%"))
         if as_lists:
@@ -171,6 +171,11 @@ def add_config_flags(parser: argparse.ArgumentParser, cls, skip=(), as_lists=Fal
         else:
             kwargs.update(type=item)
         _group(parser, placed.get(f.name, group)).add_argument(flag(f.name), **kwargs)
+
+
+def _plain(text: str) -> str:
+    """A docstring's text as --help shows it: ``code`` markup as plain words."""
+    return text.replace("``", "")
 
 
 def given(args: argparse.Namespace, cls, skip=()) -> dict:
