@@ -180,3 +180,20 @@ def test_qlearn_envs_lists_every_known_id_once_with_its_preset(run_cli):
     rows = [line.split() for line in out.splitlines()]
     assert ["Acrobot-v1", "preset", "acrobot"] in rows and ["CartPole-v1"] in rows
     assert ["ALE/Breakout-v5", "preset", "atari-nature"] in rows
+
+
+@pytest.mark.unit
+@pytest.mark.parametrize("shell", ["bash", "zsh"])
+def test_qlearn_completion_prints_a_script_of_every_command(run_cli, shell, tmp_path):
+    import shutil
+    import subprocess
+
+    code, out, err = run_cli(["completion", shell])
+    assert code == 0, err
+    for word in ("train", "gridworld", "envs", "--stop-at-return", "--learning-rate",
+                 "--episodes"):
+        assert word in out, word
+    if shell == "bash" and shutil.which("bash"):
+        script = tmp_path / "qlearn.bash"
+        script.write_text(out)
+        assert subprocess.run(["bash", "-n", str(script)]).returncode == 0

@@ -17,6 +17,13 @@ def add_parsers(sub) -> None:
     sub.add_parser("envs", help="list the environment ids (--env ID)",
                    description="The environment ids qlearn knows, by family, with the loop "
                                "that steps them and the preset --env picks for DQN.")
+    completion = sub.add_parser(
+        "completion", help="print a shell completion script (bash or zsh)",
+        description="Print the completion script of every command and flag, made by shtab "
+                    "(pip install 'qlearn[completion]'). bash: qlearn completion bash > "
+                    "~/.local/share/bash-completion/completions/qlearn; zsh: qlearn "
+                    "completion zsh > ~/.zfunc/_qlearn (a folder on $fpath).")
+    completion.add_argument("shell", choices=("bash", "zsh"))
 
 
 def _cmd_algos(args) -> int:
@@ -84,4 +91,18 @@ def _cmd_envs(args) -> int:
     return 0
 
 
-HANDLERS = {"algos": _cmd_algos, "presets": _cmd_presets, "envs": _cmd_envs}
+def _cmd_completion(args) -> int:
+    from qlearn.cli import build_parser
+    from qlearn.errors import UserError
+
+    try:
+        import shtab
+    except ImportError:
+        raise UserError("qlearn completion needs shtab: pip install 'qlearn[completion]'") \
+            from None
+    print(shtab.complete(build_parser("dqn"), shell=args.shell))
+    return 0
+
+
+HANDLERS = {"algos": _cmd_algos, "presets": _cmd_presets, "envs": _cmd_envs,
+            "completion": _cmd_completion}
