@@ -1,6 +1,7 @@
 """The code, the README and the guides say what a thing does and why; the history of how
-a figure moved (dates, machine loads, the work's own rounds) lives on the benchmarks
-pages only (docs/benchmarks.md, docs/benchmarks-history.md)."""
+a figure moved (dates, machine loads, the work's own rounds) lives on one page only,
+docs/benchmarks-history.md. docs/benchmarks.md keeps one current row per measurement and
+is held to a stricter pattern still: no issue numbers, commits or days either."""
 
 from __future__ import annotations
 
@@ -33,4 +34,33 @@ def test_code_readme_and_guides_carry_no_lab_notebook():
              if path.parent.name not in ("reference", "results")
              for number, line in enumerate(path.read_text().splitlines(), 1)
              if NOTEBOOK.search(line)]
+    assert lines == []
+
+
+BENCHMARKS = ROOT / "docs" / "benchmarks.md"
+# what a product page of figures leaves to the history page, beyond NOTEBOOK: the work's
+# issue numbers and commits, the day or the machine's mood, "before/until/since" a change
+NARRATIVE = re.compile(r"\bissues? \d+|\bsessions?\b|\bload\b|\b(today|yesterday|that day)\b|"
+                       r"\b(January|February|March|April|May|June|July|August|September|"
+                       r"October|November|December) 20\d\d\b|"
+                       r"\b(slow|slower|fast|faster|noisy|busy|idle) (day|machine)\b|"
+                       r"\b(before|until|since) (the|it|this|then)\b|"
+                       r"\b(?=[0-9a-f]*[a-f])(?=[0-9a-f]*[0-9])[0-9a-f]{7,40}\b", re.I)
+
+
+@pytest.mark.unit
+def test_the_narrative_pattern():
+    found = [bool(NARRATIVE.search(line)) for line in (
+        "measured before issue 15 changed the defaults", "at 624c415: median",
+        "a slower machine again", "load 0.6", "December 2026", "since the init change",
+        "median 2.63 s warm, 10.2 s cold", "a 1M-transition buffer: 3.2 GB in 46 s",
+        "`python benchmarks/defaults.py --only 19 --seed 1000`", "loads the executables")]
+    assert found == [True, True, True, True, True, True, False, False, False, False]
+
+
+@pytest.mark.unit
+def test_the_benchmarks_page_keeps_current_figures_only():
+    lines = [f"docs/benchmarks.md:{number}: {line.strip()[:100]}"
+             for number, line in enumerate(BENCHMARKS.read_text().splitlines(), 1)
+             if NOTEBOOK.search(line) or NARRATIVE.search(line)]
     assert lines == []
