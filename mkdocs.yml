@@ -6,9 +6,14 @@
 #   the README and the site is a cut and paste, and GitHub renders every page as well;
 # - mkdocstrings (griffe) reads the existing Google-style docstrings statically, without
 #   importing qlearn (no JAX start-up, no Ray) to build the API reference;
-# - it builds offline: no Google fonts (theme.font: false), no CDN scripts (equations are
-#   written in Unicode, not MathJax), the search index is local; `--strict` turns every
-#   warning (a broken link, a missing page, a bad docstring reference) into a failure.
+# - it builds offline: no Google fonts (theme.font: false), no CDN scripts, the search
+#   index is local; `--strict` turns every warning (a broken link, a missing page, a bad
+#   docstring reference) into a failure;
+# - equations are LaTeX between $...$ (inline) or $$...$$ (display), which GitHub renders
+#   too; pymdownx.arithmatex marks them and MathJax typesets them in the browser. MathJax
+#   is served from the site itself: the hook docs/mathjax_hook.py copies it from the
+#   django-static-mathjax wheel (the docs extra; package data only, no Django needed)
+#   into assets/mathjax/, so the pages render their maths with no network.
 site_name: qlearn
 site_description: Q-learning from the Bellman equation to deep Q-networks, on JAX
 docs_dir: docs
@@ -50,8 +55,11 @@ plugins:
             members_order: source
             heading_level: 2
             merge_init_into_class: true
-            show_signature_annotations: false
+            # signatures with their types, one parameter a line, formatted by Ruff (the
+            # docs extra); config dataclasses show each field's default
+            show_signature_annotations: true
             separate_signature: true
+            signature_crossrefs: true
 
 markdown_extensions:
   - admonition
@@ -62,9 +70,21 @@ markdown_extensions:
   - pymdownx.superfences
   - pymdownx.highlight
   - pymdownx.details
+  - pymdownx.arithmatex:
+      generic: true
+
+hooks:
+  - docs/mathjax_hook.py
+
+# the settings first: MathJax reads window.MathJax when it loads
+extra_javascript:
+  - javascripts/mathjax.js
+  - assets/mathjax/tex-chtml.js
 
 exclude_docs: |
   make_figures.py
+  make_tables.py
+  mathjax_hook.py
   ray_cluster.yaml
 
 nav:

@@ -132,14 +132,11 @@ def double_dqn():
     maximisation-bias task), 10 seeds: estimate (solid) against true return (dashed)."""
     import qlearn
     from qlearn.api import compare
+    from qlearn.cli.commands import _OVERESTIMATION_DEMO as DEMO  # the demo's own values
 
-    config = qlearn.DQNConfig(learning_starts=500, buffer_size=5_000,
-                              epsilon_decay_steps=5_000, epsilon_end=0.1,
-                              target_update_period=2_000)
     with tempfile.TemporaryDirectory() as folder:
-        compare({"double_q": [False, True]}, config, env="MaximizationBias", seeds=10,
-                out=Path(folder) / "double", total_steps=20_000, eval_period=1_000,
-                num_eval_episodes=100)
+        compare({"double_q": [False, True]}, qlearn.DQNConfig(**DEMO["config"]),
+                env=DEMO["env"], seeds=10, out=Path(folder) / "double", **DEMO["options"])
         shutil.copy(Path(folder) / "double" / "start_estimate_vs_truth.png",
                     OUT / "double_dqn.png")
 

@@ -178,18 +178,26 @@ def test_readme_is_short_and_keeps_the_quick_start():
     assert tests in (ROOT / ".ci" / "run").read_text()  # CI runs the README's command
 
 
-def test_mkdocs_build_strict(tmp_path):
-    missing = [m for m in ("mkdocs", "material", "mkdocstrings", "mkdocstrings_handlers")
+@pytest.fixture(scope="module")
+def site(tmp_path_factory) -> Path:
+    """The site, built once with ``mkdocs build --strict`` (skipped without the docs
+    extra); the build's failure is the first test's."""
+    missing = [m for m in ("mkdocs", "material", "mkdocstrings", "mkdocstrings_handlers",
+                           "mathjax")
                if importlib.util.find_spec(m) is None]
     if missing:
         pytest.skip(f"docs tools not installed ({', '.join(missing)}): "
                     "pip install -e '.[docs]'")
-    site = tmp_path / "site"
+    site = tmp_path_factory.mktemp("site")
     done = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir",
                            str(site)], cwd=ROOT, capture_output=True, text=True,
                           env={**os.environ, "NO_MKDOCS_2_WARNING": "1"},
                           timeout=300)
     assert done.returncode == 0, done.stderr[-4000:]
+    return site
+
+
+def test_mkdocs_build_strict(site):
     assert (site / "index.html").exists()
     assert (site / "reference" / "api" / "index.html").exists()
     # offline: no page asks for web fonts or a CDN
@@ -198,6 +206,47 @@ def test_mkdocs_build_strict(tmp_path):
         for host in ("fonts.googleapis.com", "fonts.gstatic.com", "cdn.jsdelivr.net",
                      "unpkg.com", "cdnjs.cloudflare.com"):
             assert host not in text, f"{html.relative_to(site)} loads from {host}"
+
+
+_MATH_RE = re.compile(r'<(span|div) class="arithmatex">(.*?)</\1>', re.S)
+
+
+def _equations(site: Path) -> list[list]:
+    """[page, tex, display] of every equation arithmatex marked in the built site."""
+    import html
+
+    found = []
+    for page in sorted(site.rglob("*.html")):
+        for match in _MATH_RE.finditer(page.read_text()):
+            tex = html.unescape(match.group(2)).strip()
+            found.append([str(page.relative_to(site)), tex[2:-2], tex.startswith("\\[")])
+    return found
+
+
+def test_equations_render_offline(site):
+    """The tutorial's maths is LaTeX that the site's own MathJax typesets: the pages load
+    MathJax from assets/mathjax/, the fonts it asks for are there, and every equation
+    parses with no unknown macro (checked with that MathJax under Node, where Node is)."""
+    import json
+    import shutil
+
+    tutorial = (site / "tutorial" / "02-dynamic-programming" / "index.html").read_text()
+    assert 'src="../../assets/mathjax/tex-chtml.js"' in tutorial
+    assert "Q^*(s, a) = R(s, a)" in tutorial  # the Bellman optimality equation for Q*
+    mathjax = site / "assets" / "mathjax"
+    assert (mathjax / "tex-chtml.js").is_file() and (mathjax / "LICENSE").is_file()
+    assert list((mathjax / "output" / "chtml" / "fonts" / "woff-v2").glob("*.woff"))
+    equations = _equations(site)
+    assert len(equations) >= 40
+    assert {Path(page).parts[0] for page, _, _ in equations} >= {"tutorial"}
+    node = shutil.which("node")
+    if node is None:
+        pytest.skip("node not installed: the equations' TeX is not parsed")
+    es5 = Path(importlib.util.find_spec("mathjax").origin).parent / "static" / "mathjax" / "es5"
+    done = subprocess.run([node, str(ROOT / "tests" / "mathjax_check.js"), str(es5)],
+                          input=json.dumps(equations), capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stdout[-4000:] + done.stderr[-2000:]
 
 
 if __name__ == "__main__":   # the runner of page_results: results.json page...
