@@ -125,13 +125,24 @@ def evaluate(run_dir: str | Path, episodes: int = 10, seed: int = 1,
     parameter file alone: a missing or corrupt metrics.csv does not matter; a corrupt
     final.msgpack falls back to best.msgpack with a one-line QlearnWarning).
 
+    Each trained seed's policy acts greedily for ``episodes`` episodes on the run's own
+    environment (rebuilt from config.json), without exploration and without learning.
+
     Args:
       run_dir: a run folder written by ``train``.
-      episodes: episodes per trained seed.
+      episodes: episodes per trained seed (an integer >= 1).
       seed: evaluation seed (distinct from training's).
       which: "final" parameters or those of the "best" evaluation during training.
+
     Returns:
-      [num_seeds, episodes] undiscounted returns (numpy).
+      numpy array [num_seeds, episodes] of undiscounted returns.
+
+    Raises:
+      ConfigError: ``episodes`` is not an integer >= 1, or ``which`` is neither "final"
+        nor "best".
+      RunFolderError: not a finished run folder, an unreadable config.json, or a
+        parameter file that is missing or fails its checksum (a corrupt final.msgpack
+        falls back to best.msgpack instead, with a QlearnWarning).
     """
     require(is_int(episodes) and episodes >= 1, "episodes", episodes, "must be an integer >= 1")
     agent_config, train_config, params = load_params(run_dir, which)

@@ -62,7 +62,8 @@ class DQNConfig:
         (epsilon-z-greedy, Dabney et al. 2021; jax_native loop only): with probability
         eps a uniform random action held for n ~ zeta(ez_exponent) steps (at most
         ez_max_duration), else greedy; needs multi_step_correction "none".
-      epsilon_start, epsilon_end: exploration schedule end points in [0, 1].
+      epsilon_start: epsilon at env step 0, in [0, 1].
+      epsilon_end: epsilon after epsilon_decay_steps env steps, in [0, 1].
       epsilon_decay_steps: env steps over which epsilon moves from start to end (>= 1).
       epsilon_schedule: "linear", "exponential" or "constant" (epsilon_start throughout).
       temperature: Boltzmann temperature (> 0), used when exploration is "boltzmann".
@@ -89,14 +90,17 @@ class DQNConfig:
         drawn with probability proportional to |delta|^alpha + 1e-6 (C51: its
         cross-entropy), losses weighted by (N P)^-beta / max; new ones at max priority.
       priority_exponent: alpha >= 0 of the priorities (0: uniform).
-      importance_exponent_start, importance_exponent_end: beta in [0, 1] of the
-        importance weights, moved linearly from start to end over the run's env steps.
+      importance_exponent_start: beta in [0, 1] of the importance weights at the start
+        of the run.
+      importance_exponent_end: beta in [0, 1] at the end; beta moves linearly from start
+        to end over the run's env steps.
       distributional: C51 (Bellemare et al. 2017): a categorical return distribution on
         num_atoms atoms spanning [v_min, v_max], learnt by the cross-entropy to the
         projected (n-step, double) target; Q is its mean. The loss field is unused, and
         multi_step_correction must be "none".
       num_atoms: atoms of the distribution (>= 2).
-      v_min, v_max: the support's ends (v_min < v_max).
+      v_min: the lowest atom of the support (< v_max).
+      v_max: the highest atom of the support (> v_min).
       noisy_nets: factorised Gaussian noisy layers (Fortunato et al. 2018) instead of the
         network's dense layers, with noise drawn afresh for every forward pass when
         acting and learning (evaluation and the held-out max-Q use the mean weights).
@@ -199,8 +203,8 @@ class QTOptConfig:
       tau: target <- tau * online + (1 - tau) * target, in (0, 1] (Polyak averaging).
       loss: "huber" or "squared".
       max_grad_norm: global-norm gradient clipping threshold (> 0; inf disables).
-      epsilon_start, epsilon_end: probability of a uniform random action, schedule end
-        points in [0, 1].
+      epsilon_start: probability of a uniform random action at env step 0, in [0, 1].
+      epsilon_end: that probability after epsilon_decay_steps env steps, in [0, 1].
       epsilon_decay_steps: env steps from start to end (>= 1).
       epsilon_schedule: "linear", "exponential" or "constant".
       noise_std: standard deviation of the Gaussian exploration noise around the CEM
@@ -283,7 +287,8 @@ class PQNConfig:
       num_minibatches: minibatches per pass (>= 1; divides num_envs x rollout_steps).
       exploration: "epsilon_greedy" or "epsilon_greedy_mixture" (PQN's: uniform w.p.
         eps), see ``qlearn.core.exploration``.
-      epsilon_start, epsilon_end: exploration schedule end points in [0, 1].
+      epsilon_start: epsilon at env step 0, in [0, 1].
+      epsilon_end: epsilon after epsilon_decay_steps env steps, in [0, 1].
       epsilon_decay_steps: env steps over which epsilon moves from start to end (>= 1).
       epsilon_schedule: "linear", "exponential" or "constant".
       reward_scale: rewards are multiplied by this for learning (> 0); returns are

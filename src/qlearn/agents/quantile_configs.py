@@ -56,6 +56,7 @@ class IQNConfig(DQNConfig):
     presets take the paper's 64, 64, 32.
 
     Attributes:
+      learning_rate: Adam step size (> 0), half of DQN's default.
       num_tau_samples: N, online fractions per loss term (>= 1; the paper's 64).
       num_tau_prime_samples: N', target fractions per loss term (>= 1; the paper's 64).
       num_quantile_samples: K, fractions for acting and the double-Q selection (>= 1;

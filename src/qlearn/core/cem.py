@@ -30,7 +30,8 @@ class CEMResult:
     Attributes:
       action: [B, D] best sample found.
       score: [B] its score.
-      mean, std: [B, D] the final sampling distribution.
+      mean: [B, D] mean of the final sampling distribution.
+      std: [B, D] its standard deviation.
       elite_score: [num_iterations, B] mean score of each iteration's elites.
     """
 
@@ -50,8 +51,10 @@ def cem_maximize(score_fn: Callable[[jax.Array], jax.Array], key, low, high, ini
       score_fn: actions [B, num_samples, D] -> scores [B, num_samples] (row b scores
         state b's samples).
       key: PRNG key.
-      low, high: [D] (or broadcastable) action bounds.
-      init_mean, init_std: [B, D] initial sampling distribution (std >= 0; traced).
+      low: [D] (or broadcastable) lower action bounds.
+      high: [D] (or broadcastable) upper action bounds.
+      init_mean: [B, D] mean of the initial sampling distribution (traced).
+      init_std: [B, D] its standard deviation (>= 0; traced).
       num_samples: samples per state per iteration (static, >= num_elites).
       num_elites: samples refitted to (static, >= 1).
       num_iterations: sampling rounds (static, >= 1).

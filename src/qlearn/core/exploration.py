@@ -138,9 +138,11 @@ def ez_greedy_step(key, q, held_action, steps_left, epsilon, exponent, max_durat
     Args:
       key: PRNG key.
       q: [num_actions] action values.
-      held_action, steps_left: the option carried in (int32 scalars; steps_left 0: none).
+      held_action: the action of the option carried in (int32 scalar).
+      steps_left: env steps left of that option (int32 scalar; 0: no option held).
       epsilon: probability of starting an option when none runs.
-      exponent, max_duration: the duration distribution's (see ``zeta_duration``).
+      exponent: the exponent of the duration distribution (see ``zeta_duration``).
+      max_duration: the longest duration it draws (see ``zeta_duration``).
     Returns:
       (int32 action, which is also the option's held action from here; its probability
       given the carried option: 1 while an option runs, else that of the mixture
@@ -168,7 +170,8 @@ def gaussian_or_uniform_action(key, greedy_action, low, high, noise_std, epsilon
     Args:
       key: PRNG key.
       greedy_action: [D] the (approximate) argmax action.
-      low, high: [D] bounds.
+      low: [D] lower bounds.
+      high: [D] upper bounds.
       noise_std: scalar or [D] standard deviation of the Gaussian noise.
       epsilon: scalar probability of the uniform draw.
     Returns:

@@ -197,7 +197,8 @@ def corrected_return(correction: str, r_t, discount_t, q_t, pi_t, actions_next, 
 
     Args:
       correction: one of CORRECTIONS.
-      r_t, discount_t: [n] rewards and discounts.
+      r_t: [n] rewards.
+      discount_t: [n] discounts (0 at a termination, gamma otherwise).
       q_t: [n, num_actions] values Q(s'_k, .) of the next states (target network).
       pi_t: [n, num_actions] target-policy probabilities at the next states.
       actions_next: [n] int, a_{k+1}, the action taken at s'_k (entry n-1 unused).

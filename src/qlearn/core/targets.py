@@ -95,7 +95,8 @@ def clipped_double_q_target(r_t, discount_t, q_t_1, q_t_2):
     Args:
       r_t: scalar reward.
       discount_t: scalar discount (0 at termination).
-      q_t_1, q_t_2: scalar values of the next state and action under the two critics.
+      q_t_1: scalar value of the next state and action under the first critic.
+      q_t_2: the same under the second critic.
     Returns:
       scalar target.
     """

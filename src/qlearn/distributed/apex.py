@@ -89,7 +89,8 @@ class ApexTrainer(ApexCheckpoints, interfaces.Trainer):
     and the run driver drive it unchanged. See the module docstring.
 
     Args:
-      agent_config, train_config: validated configs (host loop).
+      agent_config: the validated agent config (host loop).
+      train_config: the validated ``TrainConfig`` (host loop).
       apex: ApexConfig (validated).
       env: None (``train_config.env``), a Gymnasium id or an env factory (picklable).
     """

@@ -105,7 +105,8 @@ def run(jobs, trial_fn: Callable, on_event: Callable, on_done: Callable, *,
         line saying why it failed (divergence, or Ray's error after the retries).
       address: a Ray cluster's address; None: RAY_ADDRESS if set, else a new local
         instance (an already initialised Ray is used as it is).
-      num_cpus, num_gpus: resources of each trial's task.
+      num_cpus: CPUs each trial's task asks Ray for.
+      num_gpus: GPUs each trial's task asks Ray for.
       max_retries: retries of a trial whose worker died or that raised.
       setup: called on the worker before each trial (e.g. to use the driver's JAX
         compilation cache folder, on a local instance or a shared file system).

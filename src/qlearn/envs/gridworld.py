@@ -37,7 +37,8 @@ def make_gridworld(num_rows: int = 5, num_cols: int = 5, start=(0, 0), goals=Non
     """Build a GridWorld's exact model.
 
     Args:
-      num_rows, num_cols: grid size (>= 1 each).
+      num_rows: rows of the grid (>= 1).
+      num_cols: columns of the grid (>= 1).
       start: a start cell (row, col), or a sequence of cells drawn uniformly.
       goals: goal cells (default: the bottom-right cell).
       walls: blocked cells.

@@ -15,7 +15,8 @@ class ActionSpace:
     Attributes:
       kind: "discrete", "box" or "other" (a space no agent takes).
       num_actions: the number of discrete actions (discrete only).
-      low, high: [D] bounds of a 1-D box (box only; non-finite where the env has none).
+      low: [D] lower bounds of a 1-D box (box only; non-finite where the env has none).
+      high: [D] upper bounds of a 1-D box (box only; non-finite where the env has none).
       shape: the env's own action shape (a box's; () for discrete).
     """
 

@@ -259,13 +259,25 @@ def run_compare(grid: dict[str, list], config=None, *, env: str = "CartPole-v1",
     Args:
       grid: field name (of DQNConfig or TrainConfig) -> list of values; the
         configurations are named by the fields with more than one value.
-      config: the base agent options.
-      env, seeds, out, progress: as in ``train``.
+      config: the base agent config (a ``DQNConfig``; None: the defaults).
+      env: environment id, as in ``train``.
+      seeds: seeds per configuration, vmapped in one program.
+      out: the comparison's folder (required).
+      progress: show a progress bar on stderr.
       on_chunk: called with a configuration's name and its new metrics rows after every
         evaluation.
-      **train_options: fixed TrainConfig options.
+      **train_options: fixed TrainConfig options (total_steps, eval_period, ...).
+
     Returns:
-      the table: one dict per configuration.
+      list[dict]: the table, one dict per configuration (its name under
+        "configuration", then the IQMs and intervals of table.csv).
+
+    Raises:
+      ConfigError: a bad grid (an empty list, a value listed twice, an unknown field), a
+        bad option, or an ``out`` that is not empty and holds another comparison or none.
+      RunFolderError: a run folder in ``out`` that belongs to another configuration.
+      TrainingInterrupted: SIGINT/SIGTERM arrived (the run in progress wrote a
+        checkpoint; running the same comparison again resumes it).
     """
     config = DQNConfig() if config is None else config
     agent_names = {f.name for f in dataclasses.fields(config)}

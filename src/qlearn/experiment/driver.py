@@ -146,8 +146,9 @@ def drive(trainer, out=None, progress: bool = False, tensorboard: bool = True,
       progress: show a progress bar on stderr.
       tensorboard: write TensorBoard event files into the run folder.
       on_chunk: called with the new metrics rows after every evaluation.
-      state, rows, wall_offset: where a resumed run continues from (its checkpoint's
-        state, metrics rows and wall-clock seconds).
+      state: a resumed run's trainer state, from its checkpoint.
+      rows: the metrics rows written before that checkpoint.
+      wall_offset: the wall-clock seconds the run had taken at that checkpoint.
       checkpoint_sink: ``(step, data)``: also given every full checkpoint's file bytes.
       handle_signals: turn SIGINT/SIGTERM into a checkpoint and TrainingInterrupted.
       extra_config: more top-level entries for config.json (a distributed run's options).
@@ -253,8 +254,33 @@ def _drive(trainer, out, progress, tensorboard, on_chunk, state, rows, wall_offs
 
 def resume(run_dir: str | Path, progress: bool = False, tensorboard: bool = True,
            on_chunk: Callable[[list[dict]], None] | None = None) -> TrainResult:
-    """Continue a run from its newest full checkpoint, exactly as if never interrupted
-    (``qlearn.api.resume``)."""
+    """Continue a run from its newest full checkpoint, exactly as if never interrupted.
+
+    The configs come from the folder's config.json, so nothing is given twice. The
+    newest intact checkpoint is loaded (a damaged one is skipped with a warning, for the
+    one before it); the run then goes on from that env step with the same random keys,
+    replay and optimiser state, so its metrics and final parameters equal those of a run
+    never stopped. A run stopped before its first checkpoint starts again from step 0.
+    An Ape-X run starts its actors and replay shards again. ``qlearn.resume`` and
+    ``qlearn.api.resume`` are this function.
+
+    Args:
+      run_dir: the folder of a run started by ``train`` with ``out=`` (or ``qlearn
+        train --out``).
+      progress: show a progress bar on stderr.
+      tensorboard: go on writing TensorBoard event files into the run folder.
+      on_chunk: called with the new metrics rows after every evaluation.
+
+    Returns:
+      TrainResult of the whole run, the rows before the checkpoint included.
+
+    Raises:
+      RunFolderError: not a run folder, a config.json that cannot be read, a run whose
+        trainer cannot resume, a checkpoint of another configuration, or no intact
+        checkpoint left; also when another process holds the folder.
+      TrainingInterrupted: SIGINT/SIGTERM arrived again (a checkpoint was written first).
+      TrainingDiverged: NaN or inf in the loss, Q-values or parameters.
+    """
     run_dir = Path(run_dir)
     config = read_config(run_dir)
     agent_config, train_config = configs_from_dict(config, run_dir)
@@ -299,7 +325,8 @@ def run_trial(agent_config, train_config, checkpoint_data: bytes | None,
     file ``checkpoints/step_<N>.ckpt``.
 
     Args:
-      agent_config, train_config: validated configs (``make_configs``).
+      agent_config: the validated agent config (``make_configs``).
+      train_config: the validated ``TrainConfig`` (``make_configs``).
       checkpoint_data: the bytes of a full checkpoint of this configuration to continue
         from, or None to start afresh (a host-loop trial's checkpoint holds its whole
         replay).

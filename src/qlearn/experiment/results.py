@@ -29,7 +29,8 @@ class TrainResult:
     """What a training run returns.
 
     Attributes:
-      agent_config, train_config: the resolved configuration.
+      agent_config: the resolved agent config (``DQNConfig``, ``QTOptConfig``, ...).
+      train_config: the resolved ``TrainConfig``.
       metrics: one dict per evaluation per seed (the rows of metrics.csv).
       params: final online-network parameters of every seed, stacked on axis 0.
       best_params: the parameters of each seed's best greedy evaluation.
@@ -173,8 +174,30 @@ def load_params(run_dir: str | Path, which: str = "final") -> tuple[Any, TrainCo
 
 
 def load(run_dir: str | Path) -> TrainResult:
-    """Reload a finished run: its configuration, metrics and final and best parameters
-    (each file's checksum and configuration checked against config.json)."""
+    """Reload a finished run: its configuration, metrics and final and best parameters.
+
+    The configs are rebuilt from config.json, the metrics read from metrics.csv, and
+    final.msgpack and best.msgpack read into the network's parameter structure; each
+    parameter file's checksum and recorded configuration are checked against
+    config.json, so a file from another run or a damaged one is refused rather than
+    loaded. Nothing is trained or compiled beyond building the network's template.
+    ``qlearn.load`` and ``qlearn.api.load`` are this function.
+
+    Args:
+      run_dir: a run folder written by ``train`` (or ``resume``) that finished: it holds
+        config.json, metrics.csv, final.msgpack and best.msgpack.
+
+    Returns:
+      TrainResult: the run's agent and train configs, its metrics rows, the final
+        and best parameters of every seed (stacked on axis 0) and ``run_dir``.
+
+    Raises:
+      RunFolderError: ``run_dir`` is not a run folder, its config.json is missing,
+        corrupt or of another qlearn version, its metrics.csv is unreadable, or the run
+        has not finished (no final parameters).
+      CorruptFileError: a parameter file fails its checksum or belongs to another
+        configuration (a RunFolderError too).
+    """
     run_dir = Path(run_dir)
     config = read_config(run_dir)
     agent_config, train_config = configs_from_dict(config, run_dir)

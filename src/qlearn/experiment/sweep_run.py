@@ -130,8 +130,9 @@ def run_sweep(spec, out: str | Path, *, backend: str = "local",
       backend: "local" (the trials one after another in this process) or "ray" (each a
         Ray task; ``pip install 'qlearn[ray]'``). Either way only this process writes.
       ray_address: a Ray cluster to use (default $RAY_ADDRESS, else a local instance).
-      num_cpus_per_trial, num_gpus_per_trial, max_retries: override the spec's
-        (Ray only).
+      num_cpus_per_trial: replaces the spec's CPUs per trial (Ray only).
+      num_gpus_per_trial: replaces the spec's GPUs per trial (Ray only).
+      max_retries: replaces the spec's retries of a failed trial (Ray only).
       progress: show a progress bar of the env steps of all trials.
       tensorboard: write TensorBoard files into the trial folders.
     Returns:

@@ -56,7 +56,8 @@ class TabularResult:
       start_value: planning: V(start) of the solution; None for TD.
       num_iterations: planning: sweeps (value iteration) or improvement steps (policy
         iteration); None for TD.
-      num_seeds, step: TD: seeds and the mean env steps of the last evaluation.
+      num_seeds: TD: seeds trained (1 for planning).
+      step: TD: the mean env steps of the last evaluation (None for planning).
       optimal_return: TD: the optimal greedy return (None without a finite Q*).
       max_q_error: TD: max |Q - Q*| over seeds at the end (None without a finite Q*).
     """

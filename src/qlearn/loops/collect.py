@@ -39,7 +39,8 @@ def collect(env, env_params, act: Callable, key, num_transitions: int, num_envs:
     """Step ``num_envs`` envs with ``act`` until ``num_transitions`` env steps are taken.
 
     Args:
-      env, env_params: a gymnax environment.
+      env: a gymnax environment.
+      env_params: its parameters.
       act: (key, obs [num_envs, *obs_shape]) -> (actions [num_envs, ...], probs [num_envs]).
       key: PRNG key.
       num_transitions: env steps to collect, summed over the envs (>= 1).

@@ -89,7 +89,8 @@ class HostTrainer(host_state.HostCheckpoints, interfaces.Trainer):
     """A DQN or QT-Opt run on Gymnasium envs; see the module docstring.
 
     Args:
-      agent_config, train_config: validated configs (``validate``).
+      agent_config: the validated agent config (``validate``).
+      train_config: the validated ``TrainConfig`` (``validate``).
       env: None (use ``train_config.env``), a Gymnasium id or a callable returning a
         ``gymnasium.Env``.
       train_envs: optional ready vector env for training (any autoreset mode); evaluation

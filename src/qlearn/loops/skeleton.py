@@ -181,7 +181,9 @@ def gradient_steps(agent, agent_state, hyperparams, inputs, make_batch: Callable
     """One ``agent.update`` per leading entry of ``inputs`` (sample keys, or batches).
 
     Args:
-      agent, agent_state, hyperparams: the agent, its state and traced floats.
+      agent: the agent.
+      agent_state: its state.
+      hyperparams: its traced floats.
       inputs: a pytree whose leaves have a leading axis of length U (the updates).
       make_batch: input entry -> the batch of one update (e.g. a replay sample).
       max_unrolled: up to this many updates are traced one after another instead of
@@ -251,9 +253,11 @@ class Bookkeeping:
         policy before learning, on which the mean max-Q is tracked (Mnih et al. 2013).
       best_params: online parameters at the best greedy evaluation so far.
       best_eval_return: that evaluation's mean return (-inf before the first).
-      finished_return_sum, finished_count: training episodes finished since the last
-        evaluation.
-      loss_sum, loss_count: gradient steps' losses since the last evaluation.
+      finished_return_sum: sum of the returns of the training episodes finished since
+        the last evaluation.
+      finished_count: how many training episodes finished since the last evaluation.
+      loss_sum: sum of the gradient steps' losses since the last evaluation.
+      loss_count: gradient steps since the last evaluation.
       evaluations: evaluations so far.
     """
 

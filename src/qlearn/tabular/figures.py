@@ -84,7 +84,9 @@ def draw_policy(ax, mdp: MDP, v, policy=None, q=None, title: str | None = None,
       policy: [S] int actions, or q [S, A] (greedy arrows; faint where all actions tie,
         showing argmax's lowest-index choice, which a greedy agent then takes).
       annotate: write the value in each cell (default: grids up to 10x10).
-      vmin, vmax: colour range (share it across panels to compare them).
+      vmin: the value at the bottom of the colour range (share it across panels to
+        compare them).
+      vmax: the value at its top.
     Returns:
       the image artist (for a colour bar).
     """

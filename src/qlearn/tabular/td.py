@@ -64,7 +64,8 @@ def td_target(algo: str, r_t, discount_t, q_t, a_t=None, probs_t=None):
 
     Args:
       algo: "q_learning", "sarsa" or "expected_sarsa".
-      r_t, discount_t: scalar reward and discount (0 at a true termination).
+      r_t: scalar reward.
+      discount_t: scalar discount (0 at a true termination).
       q_t: [A] table row of the (pre-reset) next state.
       a_t: next action (sarsa).
       probs_t: [A] next-action probabilities (expected_sarsa).
@@ -156,7 +157,8 @@ class TabularTD:
     Args:
       config: the algorithm (TDConfig).
       run: the budget (TDRunConfig).
-      env, env_params: a TabularEnv and its params (e.g. ``registry.make(id)``).
+      env: a TabularEnv (e.g. from ``registry.make(id)``).
+      env_params: its params.
       q_star: optional [S, A] optimal values; then metrics carry max |Q - Q*| over the
         reachable states.
     """

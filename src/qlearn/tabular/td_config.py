@@ -35,8 +35,10 @@ class TDConfig:
       exploration: "epsilon_greedy" (greedy w.p. 1 - eps, each other action
         eps / (|A| - 1)), "epsilon_greedy_mixture" (uniform over all w.p. eps) or
         "boltzmann" (softmax of Q / temperature).
-      epsilon_start, epsilon_end: epsilon schedule end points in [0, 1].
-      temperature_start, temperature_end: Boltzmann temperature end points (> 0).
+      epsilon_start: epsilon at env step 0, in [0, 1].
+      epsilon_end: epsilon after epsilon_decay_steps env steps, in [0, 1].
+      temperature_start: Boltzmann temperature at env step 0 (> 0).
+      temperature_end: Boltzmann temperature after epsilon_decay_steps env steps (> 0).
       epsilon_schedule: "constant" (the start value), "linear" or "exponential",
         applied to epsilon, or to the temperature with "boltzmann" (DQNConfig's name).
       epsilon_decay_steps: env steps over which the schedule moves (>= 1).
