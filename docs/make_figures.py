@@ -3,14 +3,14 @@
     python docs/make_figures.py                 # every figure, one short run at a time
     python docs/make_figures.py dqn n_step      # some of them
     python docs/make_figures.py --list
+    python docs/make_figures.py --tiny --out DIR   # every figure at a tiny size, into DIR
 
 Each figure is a function below, named as on the command line, running the code the
 tutorial page shows and writing the figure where the page reads it. Each training run is
-short (20k env steps at most); measured on this project's 2-core CPU while other jobs
-kept its load average at 4-5: gridworld 12 s, exploration 10 s, cem 5 s, observations
-5 s, double_dqn 42 s, dqn 65-93 s (3 runs), n_step 106-146 s (3 runs); qt_opt (one
-1-seed run) 74 s of CPU time, 8.8 min wall at a load average of 27.
-An idle machine is faster.
+short (20k env steps at most); the wall time of each figure on a 2-core CPU is on the
+Benchmarks page. ``--tiny`` lowers every run's counts to TINY's (the docs test's caps, so
+that the programs compiled for the tutorial's snippets serve the figures too) and proves
+that each figure's code still runs; tests/test_docs.py runs it into a temporary folder.
 
 The Benchmarks page's figures in docs/figures/ (not tutorial/) are longer runs, made
 only when named: figure4_cartpole, figure4_minatar, multistep_cartpole and
@@ -30,6 +30,17 @@ import numpy as np
 
 BENCHMARK_OUT = Path(__file__).resolve().parent / "figures"
 OUT = BENCHMARK_OUT / "tutorial"
+# --tiny: the most a run may ask for (tests/test_docs.py's CAPS); None: as written
+TINY = {"total_steps": 2_000, "seeds": 2, "num_eval_episodes": 5, "num_episodes": 40,
+        "num_seeds": 2, "eval_period": 1_000}
+_CAPS: dict | None = None
+
+
+def _sized(**counts):
+    """``counts`` as written, or each lowered to TINY's cap under ``--tiny``."""
+    if _CAPS is None:
+        return counts
+    return {k: min(v, _CAPS[k]) if k in _CAPS else v for k, v in counts.items()}
 
 
 def _pyplot():
@@ -50,7 +61,9 @@ def gridworld():
     from qlearn.tabular import figures, planning
 
     with tempfile.TemporaryDirectory() as folder:
-        run_gridworld(GridworldConfig(), Path(folder) / "gridworld")
+        run_gridworld(GridworldConfig(**_sized(num_episodes=GridworldConfig.num_episodes,
+                                               num_seeds=GridworldConfig.num_seeds)),
+                      Path(folder) / "gridworld")
         for name in ("policy_iteration", "q_learning", "exploration"):
             shutil.copy(Path(folder) / "gridworld" / f"{name}.png", OUT / f"{name}.png")
 
@@ -86,7 +99,7 @@ def exploration():
     mdp = make_gridworld(5, 5)
     env, env_params = make_env(mdp)
     q_star = planning.value_iteration(mdp, gamma=0.9).q
-    run = td.TDRunConfig(num_episodes=200, num_evals=10, num_seeds=8)
+    run = td.TDRunConfig(**_sized(num_episodes=200, num_evals=10, num_seeds=8))
     settings = {"greedy only (eps=0)": dict(epsilon_start=0.0, epsilon_end=0.0),
                 "epsilon-greedy (eps=0.5)": dict(epsilon_start=0.5, epsilon_end=0.5),
                 "Boltzmann (T=0.1)": dict(exploration="boltzmann", temperature_start=0.1,
@@ -105,7 +118,7 @@ def _train_runs(settings: dict, env: str, **options) -> dict[str, list[dict]]:
 
     runs = {}
     for label, config in settings.items():
-        result = qlearn.train(config, env=env, **options)
+        result = qlearn.train(config, env=env, **_sized(**options))
         runs[label] = result.metrics
     return runs
 
@@ -118,7 +131,7 @@ def dqn():
     from qlearn.experiment.plots import learning_curves
 
     settings = {
-        "hard copy every 400 steps (default)": qlearn.DQNConfig(),
+        "hard copy every 200 env steps (default)": qlearn.DQNConfig(),
         "Polyak, tau 0.005 every step": qlearn.DQNConfig(tau=0.005, target_update_period=1),
         "K = 4 gradient steps per 16 env steps": qlearn.DQNConfig(num_gradient_steps=4),
     }
@@ -136,7 +149,8 @@ def double_dqn():
 
     with tempfile.TemporaryDirectory() as folder:
         compare({"double_q": [False, True]}, qlearn.DQNConfig(**DEMO["config"]),
-                env=DEMO["env"], seeds=10, out=Path(folder) / "double", **DEMO["options"])
+                env=DEMO["env"], out=Path(folder) / "double",
+                **_sized(seeds=10, **DEMO["options"]))
         shutil.copy(Path(folder) / "double" / "start_estimate_vs_truth.png",
                     OUT / "double_dqn.png")
 
@@ -259,13 +273,13 @@ def _figure4(env: str, configs: dict, out: str, **options) -> None:
 
 
 def figure4_cartpole():
-    """Benchmarks page: Mnih et al. (2013) Figure 4 at CPU scale, DQN with the defaults
-    as they were before issue 15's sweep and as it chose them, on CartPole-v1, 5 seeds
-    each, 100k env steps (greedy evaluation every 2k)."""
+    """Benchmarks page: Mnih et al. (2013) Figure 4 at CPU scale, DQN with the base the
+    defaults' sweep started from and with the defaults, on CartPole-v1, 5 seeds each,
+    100k env steps (greedy evaluation every 2k)."""
     import qlearn
 
-    # the defaults before issue 15's sweep (the text on the Diagnostics page reads this
-    # line) beside the defaults it chose
+    # the base of the defaults' sweep (the text on the Diagnostics page reads this line)
+    # beside the defaults
     before = qlearn.DQNConfig(norm="none", learning_rate_decay=False, learning_rate=1e-2,
                               target_update_period=400)
     _figure4("CartPole-v1", {"DQN, defaults before the sweep (lr 1e-2 constant)": before,
@@ -279,8 +293,8 @@ def figure4_minatar():
     (buffer 100k, epsilon over 100k steps, lr 1e-3), 5 seeds, 400k env steps."""
     import qlearn
 
-    # the base of the published run: the defaults before issue 15's sweep (no norm,
-    # constant step size, target copy every 400 env steps)
+    # the base of the published run: the defaults' sweep's base (no norm, constant step
+    # size, target copy every 400 env steps)
     config = qlearn.DQNConfig(buffer_size=100_000, epsilon_decay_steps=100_000,
                               learning_rate=1e-3, norm="none", learning_rate_decay=False,
                               target_update_period=400)
@@ -294,6 +308,8 @@ def _multistep(env: str, out: str, *options: str) -> None:
     import subprocess
 
     script = Path(__file__).resolve().parents[1] / "benchmarks" / "multistep.py"
+    if _CAPS is not None:
+        options += ("--seeds", "1", "--total-steps", str(_CAPS["total_steps"]))
     with tempfile.TemporaryDirectory() as folder:
         subprocess.run([sys.executable, str(script), "--env", env, "--out", folder, *options],
                        check=True)
@@ -326,6 +342,10 @@ def main(argv=None) -> int:
                         help=f"figures (default: the tutorial's, {', '.join(FIGURES)}; "
                         f"benchmark figures when named: {', '.join(BENCHMARK_FIGURES)})")
     parser.add_argument("--list", action="store_true")
+    parser.add_argument("--tiny", action="store_true",
+                        help="every run at a tiny size (TINY), to prove the figures still draw")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="write the figures under OUT (tutorial ones in OUT/tutorial)")
     args = parser.parse_args(argv)
     if args.list:
         print("\n".join(f"{name}: {' '.join(f.__doc__.split(chr(10) * 2)[0].split())}"
@@ -334,6 +354,10 @@ def main(argv=None) -> int:
     unknown = [n for n in args.names if n not in every]
     if unknown:
         parser.error(f"unknown figure {unknown[0]!r}; allowed: {', '.join(every)}")
+    global OUT, BENCHMARK_OUT, _CAPS
+    if args.out is not None:
+        BENCHMARK_OUT, OUT = args.out, args.out / "tutorial"
+    _CAPS = TINY if args.tiny else None
     OUT.mkdir(parents=True, exist_ok=True)
     for name in args.names or FIGURES:
         start = time.perf_counter()

@@ -9,6 +9,12 @@ earlier names), in a temporary working directory. A block preceded by a line
 ``<!-- not run: REASON -->`` is skipped, and REASON must be given. All the selected pages
 run one after another in one subprocess (``page_results``), so JAX starts once and the
 programs the pages share compile once.
+
+The tutorial is checked as a reader follows it: its pages run in order in ONE fresh
+folder, and their ``bash`` blocks run too, each ``qlearn`` command in the same process,
+with its counts lowered (tests/doc_commands.py), so that no page's files collide with
+another's. ``python tests/test_docs.py --full OUT.json PAGE...`` runs pages as written
+(no counts lowered) and records each page's wall time: the times the tutorial quotes.
 """
 
 from __future__ import annotations
@@ -35,6 +41,8 @@ _CAP_RE = re.compile(r"\b(" + "|".join(CAPS) + r")=([0-9][0-9_]*)\b")
 _FENCE_RE = re.compile(r"^```(\w*)\s*$")
 _NOT_RUN_RE = re.compile(r"^<!--\s*not run:\s*(\S.*?)\s*-->$")
 _LINK_RE = re.compile(r"!?\[[^\]]*\]\(([^)\s]+)(?:\s+\"[^\"]*\")?\)")
+TUTORIAL = ROOT / "docs" / "tutorial"
+SHELL = ("bash", "sh", "shell")
 
 
 def _rel(page: Path) -> str:
@@ -69,9 +77,14 @@ def shorten(source: str) -> str:
     return _CAP_RE.sub(cap, source)
 
 
+def _runs(page: Path, block: dict) -> bool:
+    """Whether the docs test runs this block: Python anywhere, shell on tutorial pages."""
+    return not block["skip"] and (block["lang"] == "python" or
+                                  (block["lang"] in SHELL and page.parent == TUTORIAL))
+
+
 def _python_pages():
-    return [p for p in PAGES
-            if any(b["lang"] == "python" and not b["skip"] for b in blocks(p))]
+    return [p for p in PAGES if any(_runs(p, b) for b in blocks(p))]
 
 
 def test_shorten_and_not_run_markers():
@@ -93,33 +106,47 @@ def test_shorten_and_not_run_markers():
 FAST_COMPILE = "--xla_backend_optimization_level=0"
 
 
-def run_pages(pages: list[Path]) -> dict[str, str | None]:
-    """Run each page's Python blocks as described above, in this process, page after
-    page. Returns page -> None if its blocks ran, else the failing block's traceback."""
+def run_pages(pages: list[Path], full: bool = False) -> dict[str, dict]:
+    """Run each page's blocks as described above, in this process, page after page (the
+    tutorial's pages in one shared folder). Returns page -> {"failure": None if its
+    blocks ran, else the failing block's traceback; "wall_s": the page's seconds}.
+    ``full``: counts as the page gives them."""
     import contextlib
     import io
     import tempfile
+    import time
     import traceback
 
-    results = {}
+    import doc_commands
+
+    results, tutorial_folder = {}, None
     for page in pages:
-        folder = tempfile.mkdtemp(prefix="qlearn-docs-")
-        os.chdir(folder)
+        if page.parent == TUTORIAL:
+            tutorial_folder = tutorial_folder or tempfile.mkdtemp(prefix="qlearn-tutorial-")
+            os.chdir(tutorial_folder)
+        else:
+            os.chdir(tempfile.mkdtemp(prefix="qlearn-docs-"))
         # a real module, so that dataclasses defined in a block can find their module
         module = types.ModuleType("qlearn_docs_page")
         sys.modules[module.__name__] = module
-        results[_rel(page)] = None
+        results[_rel(page)] = result = {"failure": None}
+        start = time.perf_counter()
         for block in blocks(page):
-            if block["lang"] != "python" or block["skip"]:
+            if not _runs(page, block):
                 continue
             name = f"{_rel(page)}:{block['line']}"
             try:
                 with contextlib.redirect_stdout(io.StringIO()):
-                    exec(compile(shorten(block["source"]), name, "exec"),  # noqa: S102
-                         module.__dict__)
+                    if block["lang"] in SHELL:
+                        for argv in doc_commands.commands(block["source"]):
+                            doc_commands.run(argv, shorten_counts=not full)
+                    else:
+                        source = block["source"] if full else shorten(block["source"])
+                        exec(compile(source, name, "exec"), module.__dict__)  # noqa: S102
             except BaseException:  # noqa: BLE001 - reported by the page's test
-                results[_rel(page)] = f"{name}:\n{traceback.format_exc()[-4000:]}"
+                result["failure"] = f"{name}:\n{traceback.format_exc()[-4000:]}"
                 break
+        result["wall_s"] = round(time.perf_counter() - start, 1)
     return results
 
 
@@ -143,8 +170,25 @@ def page_results(request, tmp_path_factory):
 @pytest.mark.slow
 @pytest.mark.parametrize("page", _python_pages(), ids=_rel)
 def test_python_blocks_run(page, page_results):
-    failure = page_results[_rel(page)]
+    failure = page_results[_rel(page)]["failure"]
     assert failure is None, failure
+
+
+@pytest.mark.slow
+def test_every_tutorial_figure_still_draws(tmp_path, page_results):
+    """docs/make_figures.py draws every figure of docs/figures/tutorial/ from the current
+    code: each figure's function runs at a tiny size (``--tiny``: the docs blocks' caps,
+    after page_results so that their compiled programs serve it too) into a temporary
+    folder, and writes exactly the files the tutorial shows. CI does not redraw the
+    committed figures."""
+    flags = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE}".strip()
+    done = subprocess.run([sys.executable, str(ROOT / "docs" / "make_figures.py"), "--tiny",
+                           "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
+                          timeout=900, env={**os.environ, "XLA_FLAGS": flags})
+    assert done.returncode == 0, done.stderr[-4000:]
+    drawn = sorted(p.name for p in (tmp_path / "tutorial").glob("*.png"))
+    shown = sorted(p.name for p in (ROOT / "docs" / "figures" / "tutorial").glob("*.png"))
+    assert drawn == shown
 
 
 def _links(page: Path):
@@ -249,11 +293,14 @@ def test_equations_render_offline(site):
     assert done.returncode == 0, done.stdout[-4000:] + done.stderr[-2000:]
 
 
-if __name__ == "__main__":   # the runner of page_results: results.json page...
+if __name__ == "__main__":   # the runner of page_results: [--full] results.json page...
     import json
 
     from qlearn.api import enable_compilation_cache
 
+    full = sys.argv[1:2] == ["--full"]
+    arguments = sys.argv[2:] if full else sys.argv[1:]
+    target = Path(arguments[0]).resolve()  # the pages change the working directory
     enable_compilation_cache()  # $QLEARN_CACHE_DIR: the test session's
-    target = Path(sys.argv[1])
-    target.write_text(json.dumps(run_pages([Path(p) for p in sys.argv[2:]])))
+    target.write_text(json.dumps(run_pages([Path(p).resolve() for p in arguments[1:]],
+                                           full=full), indent=1))
