@@ -153,14 +153,20 @@ def run_pages(pages: list[Path], full: bool = False) -> dict[str, dict]:
 @pytest.fixture(scope="session")
 def page_results(request, tmp_path_factory):
     """Every selected page's blocks, run in ONE subprocess (one JAX start-up, one
-    in-memory compile cache, the session's persistent one, FAST_COMPILE)."""
+    in-memory compile cache, the session's persistent one, FAST_COMPILE); then, when
+    test_every_tutorial_figure_still_draws is selected, every tutorial figure at a tiny
+    size in the same process (under "figures": its folder and failure)."""
     import json
 
+    names = {item.originalname for item in request.session.items}
     wanted = [item.callspec.params["page"] for item in request.session.items
               if item.originalname == "test_python_blocks_run"]
-    out = tmp_path_factory.mktemp("docs") / "results.json"
+    folder = tmp_path_factory.mktemp("docs")
+    out = folder / "results.json"
+    figures = (["--figures", str(folder / "figures")]
+               if "test_every_tutorial_figure_still_draws" in names else [])
     flags = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE}".strip()
-    done = subprocess.run([sys.executable, __file__, str(out), *map(str, wanted)],
+    done = subprocess.run([sys.executable, __file__, *figures, str(out), *map(str, wanted)],
                           cwd=ROOT, capture_output=True, text=True, timeout=1800,
                           env={**os.environ, "XLA_FLAGS": flags})
     assert done.returncode == 0, done.stderr[-4000:]
@@ -175,18 +181,15 @@ def test_python_blocks_run(page, page_results):
 
 
 @pytest.mark.slow
-def test_every_tutorial_figure_still_draws(tmp_path, page_results):
+def test_every_tutorial_figure_still_draws(page_results):
     """docs/make_figures.py draws every figure of docs/figures/tutorial/ from the current
-    code: each figure's function runs at a tiny size (``--tiny``: the docs blocks' caps,
-    after page_results so that their compiled programs serve it too) into a temporary
-    folder, and writes exactly the files the tutorial shows. CI does not redraw the
-    committed figures."""
-    flags = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE}".strip()
-    done = subprocess.run([sys.executable, str(ROOT / "docs" / "make_figures.py"), "--tiny",
-                           "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
-                          timeout=900, env={**os.environ, "XLA_FLAGS": flags})
-    assert done.returncode == 0, done.stderr[-4000:]
-    drawn = sorted(p.name for p in (tmp_path / "tutorial").glob("*.png"))
+    code: each figure's function runs at a tiny size (``make_figures.py --tiny``: the docs
+    blocks' caps, in page_results' process, so that the programs compiled for the
+    tutorial's snippets serve it too) into a temporary folder, and writes exactly the
+    files the tutorial shows. CI does not redraw the committed figures."""
+    figures = page_results["figures"]
+    assert figures["failure"] is None, figures["failure"]
+    drawn = sorted(p.name for p in (Path(figures["folder"]) / "tutorial").glob("*.png"))
     shown = sorted(p.name for p in (ROOT / "docs" / "figures" / "tutorial").glob("*.png"))
     assert drawn == shown
 
@@ -293,14 +296,39 @@ def test_equations_render_offline(site):
     assert done.returncode == 0, done.stdout[-4000:] + done.stderr[-2000:]
 
 
-if __name__ == "__main__":   # the runner of page_results: [--full] results.json page...
+def draw_figures(folder: Path) -> dict:
+    """docs/make_figures.py --tiny --out FOLDER, in this process: {"folder", "failure"}."""
+    import contextlib
+    import io
+    import traceback
+
+    spec = importlib.util.spec_from_file_location("make_figures",
+                                                  ROOT / "docs" / "make_figures.py")
+    try:
+        make_figures = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(make_figures)
+        with contextlib.redirect_stdout(io.StringIO()):
+            make_figures.main(["--tiny", "--out", str(folder)])
+    except BaseException:  # noqa: BLE001 - reported by the figures' test
+        return {"folder": str(folder), "failure": traceback.format_exc()[-4000:]}
+    return {"folder": str(folder), "failure": None}
+
+
+if __name__ == "__main__":   # page_results: [--full] [--figures DIR] results.json page...
+    import argparse
     import json
 
     from qlearn.api import enable_compilation_cache
 
-    full = sys.argv[1:2] == ["--full"]
-    arguments = sys.argv[2:] if full else sys.argv[1:]
-    target = Path(arguments[0]).resolve()  # the pages change the working directory
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--full", action="store_true", help="the pages' own counts")
+    parser.add_argument("--figures", type=Path, help="also draw the figures, tiny, here")
+    parser.add_argument("results", type=Path)
+    parser.add_argument("pages", nargs="*", type=Path)
+    args = parser.parse_args()
+    target = args.results.resolve()  # the pages change the working directory
     enable_compilation_cache()  # $QLEARN_CACHE_DIR: the test session's
-    target.write_text(json.dumps(run_pages([Path(p).resolve() for p in arguments[1:]],
-                                           full=full), indent=1))
+    found = run_pages([p.resolve() for p in args.pages], full=args.full)
+    if args.figures is not None:
+        found["figures"] = draw_figures(args.figures.resolve())
+    target.write_text(json.dumps(found, indent=1))
