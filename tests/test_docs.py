@@ -9,6 +9,12 @@ earlier names), in a temporary working directory. A block preceded by a line
 ``<!-- not run: REASON -->`` is skipped, and REASON must be given. All the selected pages
 run one after another in one subprocess (``page_results``), so JAX starts once and the
 programs the pages share compile once.
+
+The tutorial is checked as a reader follows it: its pages run in order in ONE fresh
+folder, and their ``bash`` blocks run too, each ``qlearn`` command in the same process,
+with its counts lowered (tests/doc_commands.py), so that no page's files collide with
+another's. ``python tests/test_docs.py --full OUT.json PAGE...`` runs pages as written
+(no counts lowered) and records each page's wall time: the times the tutorial quotes.
 """
 
 from __future__ import annotations
@@ -35,6 +41,8 @@ _CAP_RE = re.compile(r"\b(" + "|".join(CAPS) + r")=([0-9][0-9_]*)\b")
 _FENCE_RE = re.compile(r"^```(\w*)\s*$")
 _NOT_RUN_RE = re.compile(r"^<!--\s*not run:\s*(\S.*?)\s*-->$")
 _LINK_RE = re.compile(r"!?\[[^\]]*\]\(([^)\s]+)(?:\s+\"[^\"]*\")?\)")
+TUTORIAL = ROOT / "docs" / "tutorial"
+SHELL = ("bash", "sh", "shell")
 
 
 def _rel(page: Path) -> str:
@@ -69,9 +77,14 @@ def shorten(source: str) -> str:
     return _CAP_RE.sub(cap, source)
 
 
+def _runs(page: Path, block: dict) -> bool:
+    """Whether the docs test runs this block: Python anywhere, shell on tutorial pages."""
+    return not block["skip"] and (block["lang"] == "python" or
+                                  (block["lang"] in SHELL and page.parent == TUTORIAL))
+
+
 def _python_pages():
-    return [p for p in PAGES
-            if any(b["lang"] == "python" and not b["skip"] for b in blocks(p))]
+    return [p for p in PAGES if any(_runs(p, b) for b in blocks(p))]
 
 
 def test_shorten_and_not_run_markers():
@@ -93,47 +106,67 @@ def test_shorten_and_not_run_markers():
 FAST_COMPILE = "--xla_backend_optimization_level=0"
 
 
-def run_pages(pages: list[Path]) -> dict[str, str | None]:
-    """Run each page's Python blocks as described above, in this process, page after
-    page. Returns page -> None if its blocks ran, else the failing block's traceback."""
+def run_pages(pages: list[Path], full: bool = False) -> dict[str, dict]:
+    """Run each page's blocks as described above, in this process, page after page (the
+    tutorial's pages in one shared folder). Returns page -> {"failure": None if its
+    blocks ran, else the failing block's traceback; "wall_s": the page's seconds}.
+    ``full``: counts as the page gives them."""
     import contextlib
     import io
     import tempfile
+    import time
     import traceback
 
-    results = {}
+    import doc_commands
+
+    results, tutorial_folder = {}, None
     for page in pages:
-        folder = tempfile.mkdtemp(prefix="qlearn-docs-")
-        os.chdir(folder)
+        if page.parent == TUTORIAL:
+            tutorial_folder = tutorial_folder or tempfile.mkdtemp(prefix="qlearn-tutorial-")
+            os.chdir(tutorial_folder)
+        else:
+            os.chdir(tempfile.mkdtemp(prefix="qlearn-docs-"))
         # a real module, so that dataclasses defined in a block can find their module
         module = types.ModuleType("qlearn_docs_page")
         sys.modules[module.__name__] = module
-        results[_rel(page)] = None
+        results[_rel(page)] = result = {"failure": None}
+        start = time.perf_counter()
         for block in blocks(page):
-            if block["lang"] != "python" or block["skip"]:
+            if not _runs(page, block):
                 continue
             name = f"{_rel(page)}:{block['line']}"
             try:
                 with contextlib.redirect_stdout(io.StringIO()):
-                    exec(compile(shorten(block["source"]), name, "exec"),  # noqa: S102
-                         module.__dict__)
+                    if block["lang"] in SHELL:
+                        for argv in doc_commands.commands(block["source"]):
+                            doc_commands.run(argv, shorten_counts=not full)
+                    else:
+                        source = block["source"] if full else shorten(block["source"])
+                        exec(compile(source, name, "exec"), module.__dict__)  # noqa: S102
             except BaseException:  # noqa: BLE001 - reported by the page's test
-                results[_rel(page)] = f"{name}:\n{traceback.format_exc()[-4000:]}"
+                result["failure"] = f"{name}:\n{traceback.format_exc()[-4000:]}"
                 break
+        result["wall_s"] = round(time.perf_counter() - start, 1)
     return results
 
 
 @pytest.fixture(scope="session")
 def page_results(request, tmp_path_factory):
     """Every selected page's blocks, run in ONE subprocess (one JAX start-up, one
-    in-memory compile cache, the session's persistent one, FAST_COMPILE)."""
+    in-memory compile cache, the session's persistent one, FAST_COMPILE); then, when
+    test_every_tutorial_figure_still_draws is selected, every tutorial figure at a tiny
+    size in the same process (under "figures": its folder and failure)."""
     import json
 
+    names = {item.originalname for item in request.session.items}
     wanted = [item.callspec.params["page"] for item in request.session.items
               if item.originalname == "test_python_blocks_run"]
-    out = tmp_path_factory.mktemp("docs") / "results.json"
+    folder = tmp_path_factory.mktemp("docs")
+    out = folder / "results.json"
+    figures = (["--figures", str(folder / "figures")]
+               if "test_every_tutorial_figure_still_draws" in names else [])
     flags = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE}".strip()
-    done = subprocess.run([sys.executable, __file__, str(out), *map(str, wanted)],
+    done = subprocess.run([sys.executable, __file__, *figures, str(out), *map(str, wanted)],
                           cwd=ROOT, capture_output=True, text=True, timeout=1800,
                           env={**os.environ, "XLA_FLAGS": flags})
     assert done.returncode == 0, done.stderr[-4000:]
@@ -143,8 +176,22 @@ def page_results(request, tmp_path_factory):
 @pytest.mark.slow
 @pytest.mark.parametrize("page", _python_pages(), ids=_rel)
 def test_python_blocks_run(page, page_results):
-    failure = page_results[_rel(page)]
+    failure = page_results[_rel(page)]["failure"]
     assert failure is None, failure
+
+
+@pytest.mark.slow
+def test_every_tutorial_figure_still_draws(page_results):
+    """docs/make_figures.py draws every figure of docs/figures/tutorial/ from the current
+    code: each figure's function runs at a tiny size (``make_figures.py --tiny``: the docs
+    blocks' caps, in page_results' process, so that the programs compiled for the
+    tutorial's snippets serve it too) into a temporary folder, and writes exactly the
+    files the tutorial shows. CI does not redraw the committed figures."""
+    figures = page_results["figures"]
+    assert figures["failure"] is None, figures["failure"]
+    drawn = sorted(p.name for p in (Path(figures["folder"]) / "tutorial").glob("*.png"))
+    shown = sorted(p.name for p in (ROOT / "docs" / "figures" / "tutorial").glob("*.png"))
+    assert drawn == shown
 
 
 def _links(page: Path):
@@ -178,18 +225,26 @@ def test_readme_is_short_and_keeps_the_quick_start():
     assert tests in (ROOT / ".ci" / "run").read_text()  # CI runs the README's command
 
 
-def test_mkdocs_build_strict(tmp_path):
-    missing = [m for m in ("mkdocs", "material", "mkdocstrings", "mkdocstrings_handlers")
+@pytest.fixture(scope="module")
+def site(tmp_path_factory) -> Path:
+    """The site, built once with ``mkdocs build --strict`` (skipped without the docs
+    extra); the build's failure is the first test's."""
+    missing = [m for m in ("mkdocs", "material", "mkdocstrings", "mkdocstrings_handlers",
+                           "mathjax")
                if importlib.util.find_spec(m) is None]
     if missing:
         pytest.skip(f"docs tools not installed ({', '.join(missing)}): "
                     "pip install -e '.[docs]'")
-    site = tmp_path / "site"
+    site = tmp_path_factory.mktemp("site")
     done = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir",
                            str(site)], cwd=ROOT, capture_output=True, text=True,
                           env={**os.environ, "NO_MKDOCS_2_WARNING": "1"},
                           timeout=300)
     assert done.returncode == 0, done.stderr[-4000:]
+    return site
+
+
+def test_mkdocs_build_strict(site):
     assert (site / "index.html").exists()
     assert (site / "reference" / "api" / "index.html").exists()
     # offline: no page asks for web fonts or a CDN
@@ -200,11 +255,80 @@ def test_mkdocs_build_strict(tmp_path):
             assert host not in text, f"{html.relative_to(site)} loads from {host}"
 
 
-if __name__ == "__main__":   # the runner of page_results: results.json page...
+_MATH_RE = re.compile(r'<(span|div) class="arithmatex">(.*?)</\1>', re.S)
+
+
+def _equations(site: Path) -> list[list]:
+    """[page, tex, display] of every equation arithmatex marked in the built site."""
+    import html
+
+    found = []
+    for page in sorted(site.rglob("*.html")):
+        for match in _MATH_RE.finditer(page.read_text()):
+            tex = html.unescape(match.group(2)).strip()
+            found.append([str(page.relative_to(site)), tex[2:-2], tex.startswith("\\[")])
+    return found
+
+
+def test_equations_render_offline(site):
+    """The tutorial's maths is LaTeX that the site's own MathJax typesets: the pages load
+    MathJax from assets/mathjax/, the fonts it asks for are there, and every equation
+    parses with no unknown macro (checked with that MathJax under Node, where Node is)."""
+    import json
+    import shutil
+
+    tutorial = (site / "tutorial" / "02-dynamic-programming" / "index.html").read_text()
+    assert 'src="../../assets/mathjax/tex-chtml.js"' in tutorial
+    assert "Q^*(s, a) = R(s, a)" in tutorial  # the Bellman optimality equation for Q*
+    mathjax = site / "assets" / "mathjax"
+    assert (mathjax / "tex-chtml.js").is_file() and (mathjax / "LICENSE").is_file()
+    assert list((mathjax / "output" / "chtml" / "fonts" / "woff-v2").glob("*.woff"))
+    equations = _equations(site)
+    assert len(equations) >= 40
+    assert {Path(page).parts[0] for page, _, _ in equations} >= {"tutorial"}
+    node = shutil.which("node")
+    if node is None:
+        pytest.skip("node not installed: the equations' TeX is not parsed")
+    es5 = Path(importlib.util.find_spec("mathjax").origin).parent / "static" / "mathjax" / "es5"
+    done = subprocess.run([node, str(ROOT / "tests" / "mathjax_check.js"), str(es5)],
+                          input=json.dumps(equations), capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stdout[-4000:] + done.stderr[-2000:]
+
+
+def draw_figures(folder: Path) -> dict:
+    """docs/make_figures.py --tiny --out FOLDER, in this process: {"folder", "failure"}."""
+    import contextlib
+    import io
+    import traceback
+
+    spec = importlib.util.spec_from_file_location("make_figures",
+                                                  ROOT / "docs" / "make_figures.py")
+    try:
+        make_figures = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(make_figures)
+        with contextlib.redirect_stdout(io.StringIO()):
+            make_figures.main(["--tiny", "--out", str(folder)])
+    except BaseException:  # noqa: BLE001 - reported by the figures' test
+        return {"folder": str(folder), "failure": traceback.format_exc()[-4000:]}
+    return {"folder": str(folder), "failure": None}
+
+
+if __name__ == "__main__":   # page_results: [--full] [--figures DIR] results.json page...
+    import argparse
     import json
 
     from qlearn.api import enable_compilation_cache
 
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--full", action="store_true", help="the pages' own counts")
+    parser.add_argument("--figures", type=Path, help="also draw the figures, tiny, here")
+    parser.add_argument("results", type=Path)
+    parser.add_argument("pages", nargs="*", type=Path)
+    args = parser.parse_args()
+    target = args.results.resolve()  # the pages change the working directory
     enable_compilation_cache()  # $QLEARN_CACHE_DIR: the test session's
-    target = Path(sys.argv[1])
-    target.write_text(json.dumps(run_pages([Path(p) for p in sys.argv[2:]])))
+    found = run_pages([p.resolve() for p in args.pages], full=args.full)
+    if args.figures is not None:
+        found["figures"] = draw_figures(args.figures.resolve())
+    target.write_text(json.dumps(found, indent=1))

@@ -80,9 +80,10 @@ def train(config=None, *, env: str = "CartPole-v1", seeds: int = 1,
       train_config: an already resolved ``TrainConfig`` (with ``config``, from
         ``make_configs``); then ``env``, ``seeds`` and other options are not resolved
         again and must not be given.
-      stop_at_return, stop_patience: end the run once ``stop_patience`` evaluations in a
-        row average at least ``stop_at_return`` (mean over seeds); recorded in
-        config.json, so a resumed run keeps the rule.
+      stop_at_return: end the run once ``stop_patience`` evaluations in a row average at
+        least this greedy return (mean over seeds); recorded in config.json, so a resumed
+        run keeps the rule. None (the default) runs to total_steps.
+      stop_patience: consecutive evaluations ``stop_at_return`` needs (>= 1).
       **train_options: any other ``TrainConfig`` field (total_steps, num_envs, loop,
         preset, ...) or agent config field (they replace those of ``config``).
     Returns:
@@ -140,13 +141,24 @@ def evaluate(run_dir: str | Path, episodes: int = 10, seed: int = 1,
     parameter file alone: a missing or corrupt metrics.csv does not matter; a corrupt
     final.msgpack falls back to best.msgpack with a one-line QlearnWarning).
 
+    Each trained seed's policy acts greedily for ``episodes`` episodes on the run's own
+    environment (rebuilt from config.json), without exploration and without learning.
+
     Args:
       run_dir: a run folder written by ``train``.
-      episodes: episodes per trained seed.
+      episodes: episodes per trained seed (an integer >= 1).
       seed: evaluation seed (distinct from training's).
       which: "final" parameters or those of the "best" evaluation during training.
+
     Returns:
-      [num_seeds, episodes] undiscounted returns (numpy).
+      numpy array [num_seeds, episodes] of undiscounted returns.
+
+    Raises:
+      ConfigError: ``episodes`` is not an integer >= 1, or ``which`` is neither "final"
+        nor "best".
+      RunFolderError: not a finished run folder, an unreadable config.json, or a
+        parameter file that is missing or fails its checksum (a corrupt final.msgpack
+        falls back to best.msgpack instead, with a QlearnWarning).
     """
     require(is_int(episodes) and episodes >= 1, "episodes", episodes, "must be an integer >= 1")
     agent_config, train_config, params = load_params(run_dir, which)
