@@ -86,7 +86,8 @@ def _host_counts(book: skeleton.Bookkeeping, evaluations: int) -> skeleton.Bookk
 
 
 class HostTrainer(host_state.HostCheckpoints, interfaces.Trainer):
-    """A DQN or QT-Opt run on Gymnasium envs; see the module docstring.
+    """A replay agent's run (DQN and its variants, QT-Opt) on Gymnasium envs; see the
+    module docstring.
 
     Args:
       agent_config: the validated agent config (``validate``).
