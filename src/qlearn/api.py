@@ -30,7 +30,7 @@ from qlearn.experiment.configs import make_configs
 from qlearn.experiment.driver import claim, drive, resume, run_trial
 from qlearn.experiment.early_stop import StopRule
 from qlearn.experiment.results import CHECKPOINTS, TrainResult, load, load_params
-from qlearn.experiment.run_folder import check_output_path, config_dict
+from qlearn.experiment.run_folder import check_output_path, folder_config
 from qlearn.experiment.sweep_run import SweepResult, run_sweep as sweep
 from qlearn.envs import registry, spaces
 from qlearn.loops import collect as collection
@@ -118,15 +118,13 @@ def train(config=None, *, env: str = "CartPole-v1", seeds: int = 1,
                           "options (they were resolved with it)")
     else:
         select.validate(config, train_config)
-    run = config_dict(algo_name(config), config, train_config)
-    stop = {} if stop_rule is None else {"stop": dataclasses.asdict(stop_rule)}
     if apex_config is None:
         # a folder holding another run is refused before anything is built
-        with claim(out, {**run, **stop}):
+        with claim(out, folder_config(config, train_config, stop_rule=stop_rule)):
             return drive(select.make_trainer(config, train_config), out, progress,
                          tensorboard, on_chunk, stop_rule=stop_rule)
     extra = {"distributed": {"kind": "apex", **dataclasses.asdict(apex_config)}}
-    with claim(out, {**run, **extra, **stop}):
+    with claim(out, folder_config(config, train_config, extra, stop_rule)):
         trainer = apex.make_trainer(config, train_config, apex_config)
         try:
             return drive(trainer, out, progress, tensorboard, on_chunk, extra_config=extra,

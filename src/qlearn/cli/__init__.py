@@ -108,7 +108,8 @@ def main(argv: list[str] | None = None) -> int:
         argv = sys.argv[1:] if argv is None else list(argv)
         from qlearn.cli import catalog, commands, tabular
 
-        handlers = {**commands.HANDLERS, **tabular.HANDLERS, **catalog.HANDLERS}
+        handlers = {**commands.HANDLERS, **tabular.HANDLERS, **catalog.HANDLERS,
+                    "completion": _completion}
         try:
             algo = commands.algo_in(argv) if argv[:1] in (["train"], ["compare"]) else "dqn"
         except ConfigError as error:
@@ -125,6 +126,17 @@ def main(argv: list[str] | None = None) -> int:
             warnings.simplefilter("always", QlearnWarning)
             warnings.showwarning = _show_warning
             return _run(handlers[args.command], args)
+
+
+def _completion(args) -> int:
+    """``qlearn completion SHELL``: the completion script of the whole parser (shtab)."""
+    try:
+        import shtab
+    except ImportError:
+        raise UserError("qlearn completion needs shtab: pip install 'qlearn[completion]'") \
+            from None
+    print(shtab.complete(build_parser("dqn"), shell=args.shell))
+    return 0
 
 
 # How long after SIGINT/SIGTERM the command's watchdog waits for the command to end by

@@ -91,18 +91,5 @@ def _cmd_envs(args) -> int:
     return 0
 
 
-def _cmd_completion(args) -> int:
-    from qlearn.cli import build_parser
-    from qlearn.errors import UserError
-
-    try:
-        import shtab
-    except ImportError:
-        raise UserError("qlearn completion needs shtab: pip install 'qlearn[completion]'") \
-            from None
-    print(shtab.complete(build_parser("dqn"), shell=args.shell))
-    return 0
-
-
-HANDLERS = {"algos": _cmd_algos, "presets": _cmd_presets, "envs": _cmd_envs,
-            "completion": _cmd_completion}
+# (``completion`` is handled in ``qlearn.cli``, which builds the whole parser)
+HANDLERS = {"algos": _cmd_algos, "presets": _cmd_presets, "envs": _cmd_envs}

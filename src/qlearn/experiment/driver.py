@@ -29,7 +29,6 @@ from typing import Callable
 import jax
 import numpy as np
 
-from qlearn.agents.registry import algo_name
 from qlearn.errors import (CorruptFileError, QlearnWarning, RunFolderError, RunWriteError,
                            TrainingDiverged, TrainingInterrupted, os_error_message)
 from qlearn.experiment import checkpoint, early_stop, interrupts
@@ -39,8 +38,8 @@ from qlearn.experiment.early_stop import StopRule
 from qlearn.experiment.preflight import check_memory, warn_cannot_learn
 from qlearn.experiment.progress import ProgressBar
 from qlearn.experiment.results import TrainResult, is_finished, write_final
-from qlearn.experiment.run_folder import RunWriter, check_output_path, config_dict, hold, \
-    read_config, rows_from_metrics, same_config, write_atomic
+from qlearn.experiment.run_folder import RunWriter, check_output_path, \
+    folder_config, hold, read_config, rows_from_metrics, same_config, write_atomic
 from qlearn.loops import select, skeleton
 
 # The lock every writer of a run folder holds (train, resume, sweep trials, Ape-X):
@@ -156,8 +155,7 @@ def load_state(trainer, path, refusal: str, data: bytes | None = None):
     with a RunFolderError when written for another configuration than ``trainer``'s."""
     folder = Path(path).parent if data is None else None  # where a loop keeps its replay
     tree, header = checkpoint.load(path, trainer.state_template(folder), data)
-    expected = {**config_dict(algo_name(trainer.agent_config), trainer.agent_config,
-                              trainer.train_config), **trainer.extra_config}
+    expected = folder_config(trainer.agent_config, trainer.train_config, trainer.extra_config)
 
     def state_config(data):  # what the state depends on (a stop rule does not change it)
         data = comparable(data) if isinstance(data, dict) else None
@@ -219,21 +217,11 @@ def drive(trainer, out=None, progress: bool = False, tensorboard: bool = True,
                       resuming, resumed_from, stop_rule)
 
 
-class _EndedEarly(Exception):
-    """A stop rule or the caller ended the run at ``step`` (checkpoint written)."""
-
-    def __init__(self, state, step: int):
-        super().__init__(step)
-        self.state, self.step = state, step
-
-
 def run_config(trainer, extra_config: dict | None = None,
                stop_rule: StopRule | None = None) -> dict:
-    """What a trainer's run folder's config.json holds."""
-    stop = {} if stop_rule is None else {"stop": dataclasses.asdict(stop_rule)}
-    return {**config_dict(algo_name(trainer.agent_config), trainer.agent_config,
-                          trainer.train_config), **(extra_config or trainer.extra_config),
-            **stop}
+    """What a trainer's run folder's config.json holds (``folder_config``)."""
+    return folder_config(trainer.agent_config, trainer.train_config,
+                         extra_config or trainer.extra_config, stop_rule)
 
 
 @contextlib.contextmanager
@@ -318,13 +306,13 @@ def _drive(trainer, out, progress, tensorboard, on_chunk, state, rows, wall_offs
         if stop.signum is not None:
             raise TrainingInterrupted(stop.signum, step, saved["path"] if out else None)
         if watch.reason is not None:
-            raise _EndedEarly(state, step)
+            raise early_stop.EndedEarly(state, step)
 
     try:
         with bar or contextlib.nullcontext(), stop:
             try:
                 state, _ = trainer.run(record, state=state)
-            except _EndedEarly as ended:
+            except early_stop.EndedEarly as ended:
                 state = ended.state
                 if out is not None:
                     early_stop.write_stopped(out, ended.step, watch.reason)

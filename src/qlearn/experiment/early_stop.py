@@ -80,6 +80,15 @@ class Watch:
                            f"{self.rule.at_return:g}")
 
 
+class EndedEarly(Exception):
+    """Raised inside a run's chunk callback once ``Watch`` has a reason: the run ends at
+    ``step`` (its checkpoint written) with ``state``."""
+
+    def __init__(self, state, step: int):
+        super().__init__(step)
+        self.state, self.step = state, step
+
+
 def write_stopped(run_dir: Path, step: int, reason: str) -> None:
     from qlearn.experiment.run_folder import write_atomic
 

@@ -170,6 +170,18 @@ def config_dict(algo: str, agent_config, train_config) -> dict:
     })
 
 
+def folder_config(agent_config, train_config, extra_config: dict | None = None,
+                  stop_rule=None) -> dict:
+    """What config.json holds for a run of these configs: ``config_dict``, then the extra
+    top-level entries (a distributed run's options) and the stop rule
+    (``qlearn.experiment.early_stop.StopRule``), if any."""
+    from qlearn.agents.algorithms import algo_name
+
+    stop = {} if stop_rule is None else {"stop": dataclasses.asdict(stop_rule)}
+    return {**config_dict(algo_name(agent_config), agent_config, train_config),
+            **(extra_config or {}), **stop}
+
+
 def write_config(run_dir: Path, config: dict) -> None:
     """Write RUN/config.json atomically (``config`` as made by versioned or config_dict)."""
     write_atomic(Path(run_dir) / "config.json", json.dumps(config, indent=2).encode())
