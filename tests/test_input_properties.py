@@ -73,7 +73,8 @@ def test_any_command_line_succeeds_or_fails_in_one_line(argv, tmp_path, monkeypa
 
     def fake_train(agent_config, **options):  # training itself is tested elsewhere
         calls.append(options)
-        return SimpleNamespace(metrics=[{"seed": 0, "step": 1, "eval_return_mean": 0.0}])
+        return SimpleNamespace(metrics=[{"seed": 0, "step": 1, "eval_return_mean": 0.0}],
+                               stopped_early=None)  # the fields _report reads
 
     monkeypatch.setattr(api, "train", fake_train)
     monkeypatch.setattr(api, "enable_compilation_cache", lambda: None)

@@ -419,19 +419,25 @@ def _cmd_plot(args) -> int:
     return 0
 
 
-def _plot_title(runs) -> str:
-    """"<algorithm> on <env>" for each different pair among the runs' config.json."""
+def _plot_title(runs) -> str | None:
+    """"<algorithm> on <env>" for each different pair among the runs' config.json (a
+    folder with metrics.csv alone adds none); None when there is none."""
     from qlearn.agents.algorithms import ALGORITHMS
     from qlearn.experiment.run_folder import read_config
 
     pairs = []
     for run in runs:
-        config = read_config(run)
+        try:
+            config = read_config(run)
+        except RunFolderError:
+            continue
         algo = config.get("algo", "?")
         title = ALGORITHMS[algo].title if algo in ALGORITHMS else str(algo)
         env = config.get("train", {}).get("env") or config.get("env", "?")
         if f"{title} on {env}" not in pairs:
             pairs.append(f"{title} on {env}")
+    if not pairs:
+        return None
     return "; ".join(pairs[:3]) + ("; ..." if len(pairs) > 3 else "")
 
 

@@ -83,6 +83,8 @@ def import_module_of(env_id: str) -> str:
     that cannot be imported is a one-line ConfigError naming it."""
     import importlib
 
+    if not isinstance(env_id, str):  # refused by the id check that follows
+        return env_id
     module, sep, name = env_id.partition(":")
     if not sep or "/" in module:
         return env_id
