@@ -100,6 +100,10 @@ def test_a_resumed_run_keeps_its_rule_and_its_streak(tmp_path, run_cli):
 def test_stop_flags_on_the_command_line(tmp_path, run_cli):
     code, _, err = run_cli(["train", "--stop-patience", "2", "--out", tmp_path / "a"])
     assert code == 2 and err.strip() == "qlearn: error: --stop-patience=2: needs --stop-at-return"
+    code, _, err = run_cli(["train", "--stop-at-return", "1", "--stop-patience", "0",
+                            "--out", tmp_path / "a"])
+    assert code == 2 and err.strip() == "qlearn: error: --stop-patience=0: must be an " \
+        "integer >= 1", err
     code, _, err = run_cli(["train", "--resume", tmp_path / "a", "--stop-at-return", "1"])
     assert code == 2 and "cannot be combined with --resume" in err
     assert not (tmp_path / "a").exists()

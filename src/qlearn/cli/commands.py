@@ -186,7 +186,8 @@ def _cmd_train(args) -> int:
     if args.stop_patience is not None and args.stop_at_return is None:
         raise ConfigError("stop_patience", args.stop_patience, "needs --stop-at-return")
     stopping = {} if args.stop_at_return is None else dict(
-        stop_at_return=args.stop_at_return, stop_patience=args.stop_patience or 1)
+        stop_at_return=args.stop_at_return,
+        stop_patience=1 if args.stop_patience is None else args.stop_patience)
     if args.resume is not None:
         if stopping:
             raise ConfigError("stop_at_return", args.stop_at_return, "cannot be combined "
