@@ -84,8 +84,7 @@ def check_out(out: Path, config: dict) -> None:
     same command left unfinished (interrupted, or its first write failed) is accepted:
     the run starts again and rewrites every file (tabular runs are short and keep no
     checkpoints)."""
-    same = same_config(out, config)
-    if (Path(out) / "config.json").exists() and ((Path(out) / DONE).exists() or same is False):
+    if (Path(out) / DONE).exists() or same_config(out, config) is False:
         raise ConfigError("out", str(out), "already holds a run; choose another folder")
 
 
