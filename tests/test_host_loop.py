@@ -136,8 +136,8 @@ def test_a_missing_optional_package_is_one_line_naming_the_env(monkeypatch, caps
     lines = capsys.readouterr().err.strip().splitlines()
     assert "Traceback" not in "".join(lines)
     # the preset note (LunarLander-v3 takes the lunarlander preset), then the error line
-    assert lines[:-1] == ["qlearn: --env LunarLander-v3 takes preset 'lunarlander' (flags "
-                          "override its values; --preset none for the plain defaults)"]
+    assert lines[:-1] == ["qlearn: env LunarLander-v3 takes preset 'lunarlander' (given options "
+                          "override its values; preset 'none' for the plain defaults)"]
     assert lines[-1].startswith("qlearn: error: --env='LunarLander-v3': needs a package")
     assert "qlearn[box2d]" in lines[-1]
 

@@ -151,8 +151,8 @@ def test_cli_preset_recorded_in_config_json(tmp_path, capsys):
                  "--buffer-size", "128", "--out", str(out), "--no-progress"])
     assert code == 0
     notes = [line for line in capsys.readouterr().err.splitlines() if "preset" in line]
-    assert notes == ["qlearn: --env Breakout-MinAtar takes preset 'minatar' (flags override "
-                     "its values; --preset none for the plain defaults)"]
+    assert notes == ["qlearn: env Breakout-MinAtar takes preset 'minatar' (given options "
+                     "override its values; preset 'none' for the plain defaults)"]
     config = json.loads((out / "config.json").read_text())
     assert config["train"]["preset"] == "minatar"
     assert config["agent"]["network"] == "minatar_cnn"

@@ -26,7 +26,7 @@ from qlearn.agents.registry import algo_name, build_agent, traced_hyperparams
 from qlearn.errors import ConfigError, is_int, require
 from qlearn.experiment.compare import run_compare as compare
 from qlearn.experiment.compile_cache import enable_compilation_cache
-from qlearn.experiment.configs import make_configs
+from qlearn.experiment.configs import RunConfigs, make_configs, resolve_run
 from qlearn.experiment.driver import claim, drive, resume, run_trial
 from qlearn.experiment.early_stop import StopRule
 from qlearn.experiment.results import CHECKPOINTS, TrainResult, load, load_params
@@ -40,10 +40,10 @@ from qlearn.replay import dataset
 
 __all__ = ["CHECKPOINTS", "SweepResult", "TrainConfig", "TrainResult", "collect", "compare",
            "enable_compilation_cache", "evaluate", "load", "make_configs", "record_video",
-           "resume", "run_trial", "sweep", "train"]
+           "resolve_run", "resume", "run_trial", "sweep", "train"]
 
 
-def train(config=None, *, env: str = "CartPole-v1", seeds: int = 1,
+def train(config=None, *, env: str | None = None, seeds: int = 1,
           out: str | Path | None = None, progress: bool = False, tensorboard: bool = True,
           on_chunk: Callable[[list[dict]], bool | None] | None = None, distributed: str = "",
           train_config: TrainConfig | None = None, stop_at_return: float | None = None,
@@ -62,8 +62,12 @@ def train(config=None, *, env: str = "CartPole-v1", seeds: int = 1,
     Args:
       config: the agent's config (``DQNConfig``, the default; ``QRDQNConfig``,
         ``IQNConfig``, ``PQNConfig``, ``QTOptConfig``: the type selects the algorithm) or
-        an algorithm's name ("iqn": its default config; with ``preset=`` the preset's).
-      env: environment id.
+        an algorithm's name ("iqn": its default config; with ``preset=`` the preset's),
+        or the ``RunConfigs`` of ``resolve_run`` (then no other option is given).
+      env: environment id (default CartPole-v1; an offline run's default is its
+        dataset's). Without ``preset`` and a config object, an env with a preset of its
+        own takes it, with an INFO record of the "qlearn" logger (``resolve_run``, the
+        same resolution as ``qlearn train``'s).
       seeds: number of seeds trained at once.
       out: run folder to write (config.json, metrics.csv, tb/, checkpoints, figure); None
         writes nothing.
@@ -96,33 +100,24 @@ def train(config=None, *, env: str = "CartPole-v1", seeds: int = 1,
     stop_rule = None if stop_at_return is None else StopRule(stop_at_return, stop_patience)
     if stop_rule is not None:
         stop_rule.validate()
-    apex_config = None
-    if distributed:
-        from qlearn.distributed import apex
-
-        if distributed != "apex":
-            raise ConfigError("distributed", distributed, "allowed: apex")
-        names = {f.name for f in dataclasses.fields(apex.ApexConfig)}
-        apex_config = apex.ApexConfig(**{k: train_options.pop(k) for k in list(train_options)
-                                         if k in names and train_options[k] is not None})
-        loop = train_options.get("loop", "auto") if train_config is None else train_config.loop
-        if loop not in ("auto", "host"):
-            raise ConfigError("loop", loop, "must be host with distributed apex (its actors "
-                              "step Gymnasium envs)")
-        if train_config is None:
-            train_options["loop"] = "host"
-    if train_config is None:
-        config, train_config = make_configs(config, env=env, num_seeds=seeds, **train_options)
-    elif train_options or config is None:
-        raise ConfigError("train_config", "given", "needs its agent config and no other "
-                          "options (they were resolved with it)")
+    if isinstance(config, RunConfigs) or train_config is not None:
+        if train_options or distributed or config is None or (
+                train_config is not None and isinstance(config, RunConfigs)):
+            raise ConfigError("train_config", "given", "needs its agent config and no other "
+                              "options (they were resolved with it)")
+        run = config if train_config is None else RunConfigs(config, train_config)
+        select.validate(run.agent, run.train)
     else:
-        select.validate(config, train_config)
+        run = resolve_run(config, distributed=distributed, env=env, num_seeds=seeds,
+                          **train_options)
+    config, train_config, apex_config = run.agent, run.train, run.apex
     if apex_config is None:
         # a folder holding another run is refused before anything is built
         with claim(out, folder_config(config, train_config, stop_rule=stop_rule)):
             return drive(select.make_trainer(config, train_config), out, progress,
                          tensorboard, on_chunk, stop_rule=stop_rule)
+    from qlearn.distributed import apex
+
     extra = {"distributed": {"kind": "apex", **dataclasses.asdict(apex_config)}}
     with claim(out, folder_config(config, train_config, extra, stop_rule)):
         trainer = apex.make_trainer(config, train_config, apex_config)

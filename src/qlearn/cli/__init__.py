@@ -21,6 +21,8 @@ flags are built only for those commands, and JAX loads once a command line has p
 from __future__ import annotations
 
 import argparse
+import contextlib
+import logging
 import os
 import signal
 import sys
@@ -122,10 +124,27 @@ def main(argv: list[str] | None = None) -> int:
             print("qlearn: interrupted", file=sys.stderr)
             return 128 + signals.signum
         signals.holding = False
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), _announcements():
             warnings.simplefilter("always", QlearnWarning)
             warnings.showwarning = _show_warning
             return _run(handlers[args.command], args)
+
+
+@contextlib.contextmanager
+def _announcements():
+    """The "qlearn" logger's INFO records (an env's own preset, ...) as ``qlearn: ...``
+    lines on stderr while a command runs; Python callers see them as log records."""
+    logger = logging.getLogger("qlearn")
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("qlearn: %(message)s"))
+    level = logger.level
+    logger.addHandler(handler)
+    logger.setLevel(logging.INFO)
+    try:
+        yield
+    finally:
+        logger.removeHandler(handler)
+        logger.setLevel(level)
 
 
 def _completion(args) -> int:

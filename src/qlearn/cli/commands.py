@@ -170,19 +170,13 @@ def add_parsers(sub, algo: str = "dqn") -> None:
 
 def _cmd_train(args) -> int:
     import qlearn.api as api
-    from qlearn.agents.algorithms import config_class
+    from qlearn.agents.algorithms import algorithm_of, config_class
     from qlearn.distributed.apex_config import ApexConfig
     from qlearn.loops.train_config import TrainConfig
-    from qlearn.replay import dataset
 
-    algo = args.algo or "dqn"
-    config_cls = config_class(algo)
-    agent_fields = given(args, config_cls)
+    agent_fields = given(args, config_class(args.algo or "dqn"))
     train_fields = given(args, TrainConfig)
     apex_fields = given(args, ApexConfig)
-    if apex_fields and args.distributed is None:
-        field = sorted(apex_fields)[0]
-        raise ConfigError(field, apex_fields[field], "needs --distributed apex")
     if args.stop_patience is not None and args.stop_at_return is None:
         raise ConfigError("stop_patience", args.stop_patience, "needs --stop-at-return")
     stopping = {} if args.stop_at_return is None else dict(
@@ -195,13 +189,14 @@ def _cmd_train(args) -> int:
         if args.distributed is not None:
             raise ConfigError("distributed", args.distributed, "cannot be combined with "
                               "--resume (a run resumes with its own config.json)")
-        config_flags = sorted({**agent_fields, **train_fields})
+        config_flags = sorted({**agent_fields, **train_fields, **apex_fields})
         if args.algo is not None:
             raise ConfigError("algo", args.algo, "cannot be combined with --resume (a run "
                               "resumes with its own config.json)")
         if config_flags or args.out is not None:
             field = config_flags[0] if config_flags else "out"
-            raise ConfigError(field, agent_fields.get(field, train_fields.get(field, str(args.out))),
+            value = {**agent_fields, **train_fields, **apex_fields}.get(field, str(args.out))
+            raise ConfigError(field, value,
                               "cannot be combined with --resume (a run resumes with its own "
                               "config.json)")
         api.enable_compilation_cache()
@@ -211,31 +206,14 @@ def _cmd_train(args) -> int:
         except TrainingInterrupted as stopped:
             return _interrupted(stopped, out)
         return _report(result, out)
-    if train_fields.get("offline") and "env" not in train_fields:
-        train_fields["env"] = dataset.load(train_fields["offline"])[1].get("env")
-    if "preset" not in train_fields and args.distributed is None \
-            and not train_fields.get("offline"):
-        _env_preset(train_fields, algo)
-    if args.distributed is not None and train_fields.get("loop", "auto") == "auto":
-        train_fields["loop"] = "host"  # Ape-X actors step Gymnasium envs
-    preset = train_fields.get("preset", "")
-    if preset not in ("", "none"):  # the preset's algorithm's options; flags override them
-        agent_config, train_config = api.make_configs(args.algo, **agent_fields,
-                                                      **train_fields)
-    else:
-        agent_config, train_config = api.make_configs(config_cls(**agent_fields),
-                                                      **train_fields)
-    if args.distributed is not None:
-        ApexConfig(**apex_fields).validate(agent_config, train_config)
-    out = check_output_path(args.out or Path("runs") / (f"{algo}-{train_config.env}-"
-                                                        f"{time.strftime('%Y%m%d-%H%M%S')}"))
+    # the same resolution as qlearn.train's (an env's own preset, Ape-X's loop)
+    run = api.resolve_run(args.algo, distributed=args.distributed or "", **agent_fields,
+                          **train_fields, **apex_fields)
+    name = f"{algorithm_of(run.agent).name}-{run.train.env}-{time.strftime('%Y%m%d-%H%M%S')}"
+    out = check_output_path(args.out or Path("runs") / name)
     api.enable_compilation_cache()
     try:
-        distributed = {"distributed": args.distributed, **apex_fields} if args.distributed \
-            else {}
-        # the configs resolved above are trained as they are (not resolved again)
-        result = api.train(agent_config, train_config=train_config, out=out,
-                           progress=not args.no_progress, **distributed, **stopping)
+        result = api.train(run, out=out, progress=not args.no_progress, **stopping)
     except TrainingInterrupted as stopped:
         return _interrupted(stopped, out)
     return _report(result, out)
@@ -250,20 +228,6 @@ def _interrupted(stopped: TrainingInterrupted, out: Path) -> int:
         print(f"qlearn: {name} at step {stopped.step}: checkpoint {stopped.checkpoint}; "
               f"resume with: qlearn train --resume {out}", file=sys.stderr)
     return 128 + stopped.signum
-
-
-def _env_preset(train_fields: dict, algo: str) -> None:
-    """An env with a preset of its own for ``algo`` (``presets.for_env``) takes it when
-    none is named, and says so in one line."""
-    from qlearn import presets
-    from qlearn.loops.train_config import TrainConfig
-
-    env = train_fields.get("env", TrainConfig.env)
-    name = presets.for_env(env, algo)
-    if name:
-        train_fields["preset"] = name
-        print(f"qlearn: --env {env} takes preset {name!r} (flags override its values; "
-              f"--preset none for the plain defaults)", file=sys.stderr)
 
 
 def _report(result, out: Path) -> int:
@@ -340,8 +304,8 @@ def _cmd_sweep(args) -> int:
 
 # Maximisation bias (Sutton & Barto, Example 6.7) with DQN against Double DQN.
 _OVERESTIMATION_DEMO = dict(
-    # on the DQN defaults before issue 15's sweep (the published figure's): no norm, a
-    # constant step size of 1e-2
+    # the published figure's settings: a slow target copy, no norm, a constant step size
+    # of 1e-2 (the decoupled estimate corrects only as far as online and target differ)
     config=dict(learning_starts=500, buffer_size=5_000, epsilon_decay_steps=5_000,
                 epsilon_end=0.1, target_update_period=2_000, norm="none",
                 learning_rate_decay=False, learning_rate=1e-2),

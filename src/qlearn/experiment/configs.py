@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 from pathlib import Path
 from typing import Any
 
@@ -107,3 +108,64 @@ def comparable(config: dict | None) -> dict | None:
     if config is None:
         return None
     return {k: v for k, v in json.loads(json.dumps(config)).items() if k != "qlearn_version"}
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfigs:
+    """What one training request resolves to: the agent's config, the run's, and the
+    distribution's (an ``ApexConfig``, or None for one process)."""
+    agent: Any
+    train: TrainConfig
+    apex: Any = None
+
+
+def resolve_run(config=None, *, distributed: str = "", **options) -> RunConfigs:
+    """The one door of ``qlearn train`` and ``qlearn.train``: (algorithm or config, env,
+    preset, options) -> validated configs, so that the same request gives the same
+    config.json from either.
+
+    Beyond ``make_configs``: an env with a preset of its own for the algorithm
+    (``presets.for_env``: Acrobot-v1, MinAtar and Atari ids, ...) takes it when no
+    ``preset`` is given and the agent config is not given as an object; this is announced
+    once, as an INFO record of the "qlearn" logger (the CLI prints it on stderr).
+    ``preset="none"`` keeps the plain defaults. An offline run without an env takes its
+    dataset's. ``distributed="apex"`` takes the ``ApexConfig`` fields from ``options``
+    (they are refused without it), trains on the host loop (its actors step Gymnasium
+    envs) and takes no env preset.
+    """
+    from qlearn.distributed.apex_config import ApexConfig
+
+    apex_names = {f.name for f in dataclasses.fields(ApexConfig)}
+    apex_options = {k: options.pop(k) for k in list(options)
+                    if k in apex_names and options[k] is not None}
+    if distributed not in ("", "apex"):
+        raise ConfigError("distributed", distributed, "allowed: apex (or none)")
+    if apex_options and not distributed:
+        name = sorted(apex_options)[0]
+        raise ConfigError(name, apex_options[name], "needs --distributed apex")
+    if options.get("offline") and options.get("env") is None:
+        from qlearn.replay import dataset
+
+        options["env"] = dataset.load(options["offline"])[1].get("env")
+    if options.get("env") is None:
+        options["env"] = TrainConfig.env
+    if distributed:
+        loop = options.get("loop") or "auto"
+        if loop not in ("auto", "host"):
+            raise ConfigError("loop", loop, "must be host with distributed apex (its actors "
+                              "step Gymnasium envs)")
+        options["loop"] = "host"
+    elif options.get("preset") is None and not options.get("offline") \
+            and isinstance(options["env"], str) and (config is None or isinstance(config, str)):
+        name = presets.for_env(options["env"], config or "dqn")
+        if name:
+            options["preset"] = name
+            logging.getLogger("qlearn").info(
+                "env %s takes preset %r (given options override its values; preset 'none' "
+                "for the plain defaults)", options["env"], name)
+    agent, train = make_configs(config, **options)
+    apex = None
+    if distributed:
+        apex = ApexConfig(**apex_options)
+        apex.validate(agent, train)
+    return RunConfigs(agent, train, apex)
