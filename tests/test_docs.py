@@ -205,6 +205,47 @@ def _links(page: Path):
         yield target
 
 
+# a figure a page quotes: a decimal, a count with thousands separators, a percentage
+_QUOTED_RE = re.compile(r"(?<![\w.,])(\d{1,3}(?:,\d{3})+|\d+\.\d+|\d+(?=%|-\d+%))"
+                        r"(?![\w]|\.\d)")
+# references, not figures: "Example 6.7", "Figure 4", "v5"
+_CITED_RE = re.compile(r"\b(Example|Figure|Section|Table|Chapter|v)\s?\d+(\.\d+)*", re.I)
+
+
+def _digits(text: str) -> str:
+    return re.sub(r"(?<=\d)[_,](?=\d)", "", text)
+
+
+def unsourced_figures(page: Path) -> list[str]:
+    """The figures a page's prose quotes that no block of the page shows: every number
+    must be in a command, a snippet, an output block or inline code of the same page
+    (the page's time line aside: ``test_docs.py --full`` measures it)."""
+    text = page.read_text()
+    prose = re.sub(r"^```.*?^```", "", text, flags=re.S | re.M)
+    inline = re.findall(r"`([^`\n]*)`", prose)
+    shown = _digits(" ".join([b["source"] for b in blocks(page)] + inline))
+    have = set(re.findall(r"\d+(?:\.\d+)?", shown))
+    prose = "\n".join(line for line in re.sub(r"`[^`\n]*`", "", prose).splitlines()
+                      if not line.startswith("*Time on a laptop CPU"))
+    prose = re.sub(r"\]\([^)]*\)", "]", _CITED_RE.sub("", prose))
+    return [n for n in _QUOTED_RE.findall(prose) if _digits(n) not in have]
+
+
+def test_quoted_figures_pattern(tmp_path):
+    page = tmp_path / "page.md"
+    page.write_text("*Time on a laptop CPU: about 1.5 min.*\n\n```python\nrun(steps=2_000)\n"
+                    "```\n\n```text\nreturn 13.6\n```\n\nIt reached 13.6 in 2,000 steps "
+                    "(`gamma=0.99`, 0.99; Example 6.7), 61.5 ms an update, 35-50% more.\n")
+    assert unsourced_figures(page) == ["61.5", "35", "50"]
+
+
+@pytest.mark.parametrize("page", sorted(TUTORIAL.glob("*.md")), ids=_rel)
+def test_every_figure_a_tutorial_page_quotes_comes_from_the_page(page):
+    """Every number a tutorial page quotes is shown by a command or snippet of that
+    page (its printed output included), so that a reader can reproduce it there."""
+    assert unsourced_figures(page) == []
+
+
 @pytest.mark.parametrize("page", PAGES, ids=_rel)
 def test_relative_links_resolve(page):
     missing = []

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-NOTEBOOK = re.compile(r"\bsessions? \d|\b(earlier|this|next) session\b|"
+NOTEBOOK = re.compile(r"\bsessions? \d|\bissues? #?\d|\b(earlier|this|next) session\b|"
                       r"20\d\d-[01]\d-[0-3]\d|\b(slow|fast|noisy|normal) day\b|"
                       r"alternating pairs|\bload (average )?\d+(\.\d+)?\b", re.I)
 PRODUCT_TEXT = [ROOT / "README.md", *sorted((ROOT / "src" / "qlearn").rglob("*.py")),
