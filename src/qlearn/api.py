@@ -114,8 +114,8 @@ def train(config=None, *, env: str | None = None, seeds: int = 1,
     if apex_config is None:
         # a folder holding another run is refused before anything is built
         with claim(out, folder_config(config, train_config, stop_rule=stop_rule)):
-            return drive(select.make_trainer(config, train_config), out, progress,
-                         tensorboard, on_chunk, stop_rule=stop_rule)
+            return drive(select.make_trainer(config, train_config, run.env), out, progress,
+                         tensorboard, on_chunk, stop_rule=stop_rule, env=run.env)
     from qlearn.distributed import apex
 
     extra = {"distributed": {"kind": "apex", **dataclasses.asdict(apex_config)}}
@@ -129,7 +129,7 @@ def train(config=None, *, env: str | None = None, seeds: int = 1,
 
 
 def evaluate(run_dir: str | Path, episodes: int = 10, seed: int = 1,
-             which: str = "final"):
+             which: str = "final", env=None):
     """Greedy returns of a saved run's parameters (read from config.json and the
     parameter file alone: a missing or corrupt metrics.csv does not matter; a corrupt
     final.msgpack falls back to best.msgpack with a one-line QlearnWarning).
@@ -142,6 +142,8 @@ def evaluate(run_dir: str | Path, episodes: int = 10, seed: int = 1,
       episodes: episodes per trained seed (an integer >= 1).
       seed: evaluation seed (distinct from training's).
       which: "final" parameters or those of the "best" evaluation during training.
+      env: the env object a run was given in Python that config.json cannot name (a
+        lambda, an instance); a run named by id or import path needs none.
 
     Returns:
       numpy array [num_seeds, episodes] of undiscounted returns.
@@ -154,9 +156,9 @@ def evaluate(run_dir: str | Path, episodes: int = 10, seed: int = 1,
         falls back to best.msgpack instead, with a QlearnWarning).
     """
     require(is_int(episodes) and episodes >= 1, "episodes", episodes, "must be an integer >= 1")
-    agent_config, train_config, params = load_params(run_dir, which)
+    agent_config, train_config, params = load_params(run_dir, which, env)
     train_config = dataclasses.replace(train_config, num_eval_episodes=episodes, offline="")
-    trainer = select.make_trainer(agent_config, train_config)
+    trainer = select.make_trainer(agent_config, train_config, env)
     try:
         return trainer.evaluate_params(params, seed)
     finally:

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Callable
 
 import gymnasium as gym
 from gymnasium.vector import AutoresetMode, SyncVectorEnv, VectorEnv
 
-from qlearn.envs import atari, atari_vector
+from qlearn.envs import atari, atari_vector, sources
 from qlearn.errors import ConfigError
 
 
@@ -55,7 +56,14 @@ def env_factory(env, repeat_action_probability: float = 0.0,
         raise ConfigError("atari_backend", atari_backend,
                           f"allowed: {', '.join(atari.BACKENDS)}")
     if callable(env) and not isinstance(env, str):
-        return env
+        return OneHotIfDiscrete(env)
+    own = sources.attribute(env)  # module:name of the user's env class or factory
+    if own is not None:
+        if not callable(own):
+            raise ConfigError("env", env, f"names a {type(own).__name__}, not an env class "
+                              f"or a factory")
+        return OneHotIfDiscrete(own if render_mode is None else
+                                functools.partial(own, render_mode=render_mode))
     gym_id = import_module_of(env)
     if atari.is_atari(env):
         try:
@@ -74,7 +82,78 @@ def env_factory(env, repeat_action_probability: float = 0.0,
     if repeat_action_probability > 0:
         raise ConfigError("repeat_action_probability", repeat_action_probability,
                           "is supported on gymnax and Atari ids only; must be 0 here")
-    return lambda: _make(gym_id, render_mode)
+    return OneHotIfDiscrete(functools.partial(_make, gym_id, render_mode))
+
+
+@dataclass(frozen=True)
+class OneHotIfDiscrete:
+    """Builds the env of ``factory``; a Discrete observation space is given to the agent
+    as one-hot float vectors (``gymnasium.wrappers.TransformObservation``)."""
+
+    factory: Callable[[], gym.Env]
+
+    def __call__(self) -> gym.Env:
+        env = self.factory()
+        space = getattr(env, "observation_space", None)
+        if not isinstance(space, gym.spaces.Discrete):
+            return env
+        import numpy as np
+
+        n, start = int(space.n), int(space.start)
+        eye = np.eye(n, dtype=np.float32)
+        return gym.wrappers.TransformObservation(
+            env, lambda obs: eye[int(obs) - start], gym.spaces.Box(0.0, 1.0, (n,), np.float32))
+
+
+# observation spaces the agents cannot take -> the Gymnasium wrapper that makes a Box
+_OBSERVATION_WRAPPERS = {"Dict": "FlattenObservation", "Tuple": "FlattenObservation",
+                         "MultiDiscrete": "FlattenObservation",
+                         "MultiBinary": "FlattenObservation"}
+
+
+def check_env(env: gym.Env, label) -> None:
+    """One-line ConfigErrors, naming the env, for spaces no agent takes (and the wrapper
+    that fixes them) and for ``reset``/``step`` results of the wrong shape or type: the
+    env is reset and stepped once with a sampled action."""
+    obs_space, act_space = env.observation_space, env.action_space
+    if not isinstance(obs_space, gym.spaces.Box):
+        kind = type(obs_space).__name__
+        wrapper = _OBSERVATION_WRAPPERS.get(kind)
+        fix = (f"; apply gymnasium.wrappers.{wrapper}" if wrapper else
+               "; wrap the env so that it observes a Box")
+        raise ConfigError("env", label, f"has a {kind} observation space; qlearn takes Box "
+                          f"(any shape) or Discrete (one-hot) observations{fix}")
+    if not isinstance(act_space, (gym.spaces.Discrete, gym.spaces.Box)):
+        raise ConfigError("env", label, f"has a {type(act_space).__name__} action space; "
+                          f"qlearn takes Discrete or Box actions (a MultiDiscrete one can be "
+                          f"a Discrete over its combinations, in an ActionWrapper)")
+    reset = env.reset(seed=0)
+    _check_result(label, "reset()", reset, 2, obs_space)
+    step = env.step(act_space.sample())
+    _check_result(label, "step(action)", step, 5, obs_space)
+
+
+def _check_result(label, call: str, result, length: int, space) -> None:
+    import numpy as np
+
+    what = "(obs, info)" if length == 2 else "(obs, reward, terminated, truncated, info)"
+    if not isinstance(result, tuple) or len(result) != length:
+        raise ConfigError("env", label, f"{call} returned {_short(result)}; Gymnasium's API "
+                          f"returns {what}")
+    obs = np.asarray(result[0])
+    if obs.shape != space.shape or not np.issubdtype(obs.dtype, np.number) and \
+            obs.dtype != bool:
+        raise ConfigError("env", label, f"{call} returned an observation of shape "
+                          f"{obs.shape} and dtype {obs.dtype}; its observation space is "
+                          f"{space}")
+    if length == 5 and not np.isscalar(result[1]) and np.ndim(result[1]) != 0:
+        raise ConfigError("env", label, f"{call} returned reward {_short(result[1])}; "
+                          f"it must be a number")
+
+
+def _short(value) -> str:
+    text = repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."
 
 
 def import_module_of(env_id: str) -> str:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import functools
 
-from qlearn.envs import gymnax_modules
+from qlearn.envs import gymnax_modules, sources
 from qlearn.envs.gridworld import GRIDWORLDS
 from qlearn.envs.probes import PROBES
 from qlearn.envs.sticky import StickyActions
@@ -68,6 +68,8 @@ def make(env_id: str, repeat_action_probability: float = 0.0):
     elif env_id in tabular_ids():
         env = TabularEnv(make_mdp(env_id), "coords" if env_id.endswith(_COORDS) else "onehot")
         env_params = env.default_params
+    elif sources.builds_gymnax(env_id):  # module:name, the user's own gymnax env
+        env, env_params = sources.gymnax_pair(sources.attribute(env_id))
     elif env_id in _EXCLUDED or env_id not in gymnax_modules.registered_ids():
         raise ConfigError("env", env_id, f"unknown environment; allowed: {', '.join(known_ids())}")
     else:

@@ -14,7 +14,8 @@ import numpy as np
 from qlearn import presets
 from qlearn.agents.algorithms import ALGORITHMS, algorithm_of, config_class, is_config
 from qlearn.agents.configs import DQNConfig
-from qlearn.errors import ConfigError, RunFolderError
+from qlearn.envs import sources
+from qlearn.errors import ConfigError, RunFolderError, require
 from qlearn.loops import select
 from qlearn.loops.train_config import TrainConfig
 
@@ -29,7 +30,7 @@ def _plain(value):
     return value
 
 
-def make_configs(config=None, **options) -> tuple[Any, TrainConfig]:
+def make_configs(config=None, *, given_env=None, **options) -> tuple[Any, TrainConfig]:
     """Resolve and validate both configs (agent: any algorithm's config, or its name;
     default DQNConfig); unknown option names are a ConfigError.
 
@@ -39,6 +40,8 @@ def make_configs(config=None, **options) -> tuple[Any, TrainConfig]:
     combined with a ``config`` object. Under both lie the run settings of the
     algorithm's row (``Algorithm.train_defaults``). The loop is recorded resolved
     ("auto" becomes "jax_native" or "host"), so config.json says which loop ran.
+    ``given_env``: the env object a Python caller gave (``resolve_run``), checked in place
+    of the ``env`` string.
     """
     algo = None
     if isinstance(config, str):  # an algorithm's name: its default config
@@ -78,13 +81,14 @@ def make_configs(config=None, **options) -> tuple[Any, TrainConfig]:
     config = dataclasses.replace(config, **{f.name: _plain(getattr(config, f.name))
                                             for f in dataclasses.fields(config)})
     train_config = TrainConfig(**train_options)
-    select.validate(config, train_config)
+    select.validate(config, train_config, given_env)
     return config, dataclasses.replace(train_config, loop=select.loop_name(train_config))
 
 
-def configs_from_dict(data: dict, run_dir: Path) -> tuple[Any, TrainConfig]:
+def configs_from_dict(data: dict, run_dir: Path, env=None) -> tuple[Any, TrainConfig]:
     """Rebuild and validate the configs of a run folder's config.json (the dataset of an
-    offline run is needed to resume it, not to load or evaluate it)."""
+    offline run is needed to resume it, not to load or evaluate it). ``env``: the object
+    a run trained on when config.json could not name it (``given:...``), given again."""
     try:
         cls = config_class(data.get("algo"))
     except ConfigError:
@@ -98,7 +102,11 @@ def configs_from_dict(data: dict, run_dir: Path) -> tuple[Any, TrainConfig]:
     except (TypeError, KeyError) as e:
         raise RunFolderError(f"{run_dir}/config.json: does not match this qlearn version "
                              f"({e})") from None
-    select.validate(agent_config, dataclasses.replace(train_config, offline=""))
+    if sources.is_given(train_config.env) and env is None:
+        raise RunFolderError(f"{run_dir}: it trained on an env object given in Python "
+                             f"({train_config.env.removeprefix(sources.GIVEN)}); pass it "
+                             f"again (env=...)")
+    select.validate(agent_config, dataclasses.replace(train_config, offline=""), env)
     return agent_config, train_config
 
 
@@ -113,10 +121,12 @@ def comparable(config: dict | None) -> dict | None:
 @dataclasses.dataclass(frozen=True)
 class RunConfigs:
     """What one training request resolves to: the agent's config, the run's, and the
-    distribution's (an ``ApexConfig``, or None for one process)."""
+    distribution's (an ``ApexConfig``, or None for one process); ``env``, the env object
+    a Python caller gave that config.json cannot name (``qlearn.envs.sources``), or None."""
     agent: Any
     train: TrainConfig
     apex: Any = None
+    env: Any = None
 
 
 def resolve_run(config=None, *, distributed: str = "", **options) -> RunConfigs:
@@ -149,6 +159,7 @@ def resolve_run(config=None, *, distributed: str = "", **options) -> RunConfigs:
         options["env"] = dataset.load(options["offline"])[1].get("env")
     if options.get("env") is None:
         options["env"] = TrainConfig.env
+    given = _given_env(options)
     if distributed:
         loop = options.get("loop") or "auto"
         if loop not in ("auto", "host"):
@@ -163,9 +174,32 @@ def resolve_run(config=None, *, distributed: str = "", **options) -> RunConfigs:
             logging.getLogger("qlearn").info(
                 "env %s takes preset %r (given options override its values; preset 'none' "
                 "for the plain defaults)", options["env"], name)
-    agent, train = make_configs(config, **options)
+    agent, train = make_configs(config, given_env=given, **options)
     apex = None
     if distributed:
+        require(given is None, "env", train.env, "must be an id or an import path with "
+                "distributed apex (its actors build their own envs)")
         apex = ApexConfig(**apex_options)
         apex.validate(agent, train)
-    return RunConfigs(agent, train, apex)
+    return RunConfigs(agent, train, apex, given)
+
+
+def _given_env(options: dict):
+    """An env given as an object: its import path in ``options["env"]`` where it has one
+    (then None is returned), else its ``given:`` description, with the loop it needs and
+    a vector env's count; the object is returned."""
+    env = options["env"]
+    if isinstance(env, str):
+        return None
+    path = sources.import_path(env)
+    options["env"] = path or sources.describe(env)
+    if path is not None:
+        return None
+    if (options.get("loop") or "auto") == "auto":
+        options["loop"] = "jax_native" if sources.is_gymnax(env) else "host"
+    count = getattr(env, "num_envs", None)
+    if isinstance(count, int):  # a gymnasium VectorEnv trains as it is
+        require(options.get("num_envs") in (None, count), "num_envs",
+                options.get("num_envs"), f"must be the given vector env's ({count})")
+        options["num_envs"] = count
+    return env

@@ -172,7 +172,7 @@ def drive(trainer, out=None, progress: bool = False, tensorboard: bool = True,
           on_chunk: Callable[[list[dict]], None] | None = None, state=None, rows=None,
           wall_offset: float = 0.0, checkpoint_sink=None, handle_signals: bool = True,
           extra_config: dict | None = None, resuming: bool = False,
-          resumed_from=None, stop_rule: StopRule | None = None) -> TrainResult:
+          resumed_from=None, stop_rule: StopRule | None = None, env=None) -> TrainResult:
     """Run ``trainer`` to its end and own everything around it.
 
     Args:
@@ -194,6 +194,7 @@ def drive(trainer, out=None, progress: bool = False, tensorboard: bool = True,
         before writing another).
       stop_rule: end the run once an evaluation return is reached (``early_stop``); it
         is recorded in config.json.
+      env: the env object given in Python, kept on the result (its ``policy``).
     Returns:
       TrainResult.
     Raises:
@@ -206,15 +207,14 @@ def drive(trainer, out=None, progress: bool = False, tensorboard: bool = True,
     """
     out = None if out is None else check_output_path(out)
     check_memory(trainer)  # before anything is allocated or written
-    if out is None:
-        return _drive(trainer, None, progress, tensorboard, on_chunk, state, rows,
-                      wall_offset, checkpoint_sink, handle_signals, extra_config,
-                      resuming, resumed_from, stop_rule)
     fresh = state is None and not resuming
-    with claim(out, run_config(trainer, extra_config, stop_rule) if fresh else None):
-        return _drive(trainer, out, progress, tensorboard, on_chunk, state, rows,
-                      wall_offset, checkpoint_sink, handle_signals, extra_config,
-                      resuming, resumed_from, stop_rule)
+    with contextlib.nullcontext() if out is None else \
+            claim(out, run_config(trainer, extra_config, stop_rule) if fresh else None):
+        result = _drive(trainer, out, progress, tensorboard, on_chunk, state, rows,
+                        wall_offset, checkpoint_sink, handle_signals, extra_config,
+                        resuming, resumed_from, stop_rule)
+    result.env = env
+    return result
 
 
 def run_config(trainer, extra_config: dict | None = None,
@@ -337,7 +337,7 @@ def _drive(trainer, out, progress, tensorboard, on_chunk, state, rows, wall_offs
 
 
 def resume(run_dir: str | Path, progress: bool = False, tensorboard: bool = True,
-           on_chunk: Callable[[list[dict]], None] | None = None) -> TrainResult:
+           on_chunk: Callable[[list[dict]], None] | None = None, env=None) -> TrainResult:
     """Continue a run from its newest full checkpoint, exactly as if never interrupted.
 
     The configs come from the folder's config.json, so nothing is given twice. The
@@ -354,6 +354,7 @@ def resume(run_dir: str | Path, progress: bool = False, tensorboard: bool = True
       progress: show a progress bar on stderr.
       tensorboard: go on writing TensorBoard event files into the run folder.
       on_chunk: called with the new metrics rows after every evaluation.
+      env: the env object of a run given one that config.json cannot name (``load``).
 
     Returns:
       TrainResult of the whole run, the rows before the checkpoint included.
@@ -367,7 +368,7 @@ def resume(run_dir: str | Path, progress: bool = False, tensorboard: bool = True
     """
     run_dir = Path(run_dir)
     config = read_config(run_dir)
-    agent_config, train_config = configs_from_dict(config, run_dir)
+    agent_config, train_config = configs_from_dict(config, run_dir, env)
     rule = early_stop.rule_from_config(config)
     stopped = early_stop.read_stopped(run_dir)
     if stopped is not None:
@@ -381,13 +382,13 @@ def resume(run_dir: str | Path, progress: bool = False, tensorboard: bool = True
             trainer = apex.trainer_from_config(agent_config, train_config,
                                                config["distributed"])
         else:
-            trainer = select.make_trainer(agent_config, train_config)
+            trainer = select.make_trainer(agent_config, train_config, env)
         try:
             found = checkpoint_files(run_dir)
             if not found and not is_finished(run_dir):
                 # it stopped before its first checkpoint: start it as a fresh run would
                 return drive(trainer, run_dir, progress, tensorboard, on_chunk, resuming=True,
-                             stop_rule=rule)
+                             stop_rule=rule, env=env)
             if not trainer.resumable:
                 raise RunFolderError(f"{run_dir}: runs of {type(trainer).__name__} cannot "
                                      f"resume; start a new run")
@@ -399,7 +400,7 @@ def resume(run_dir: str | Path, progress: bool = False, tensorboard: bool = True
             path, (state, header) = loaded
             return drive(trainer, run_dir, progress, tensorboard, on_chunk, state=state,
                          rows=header["rows"], wall_offset=header["wall_s"], resuming=True,
-                         resumed_from=path, stop_rule=rule)
+                         resumed_from=path, stop_rule=rule, env=env)
         finally:
             trainer.close()
 

@@ -37,6 +37,8 @@ class TrainResult:
       run_dir: the run folder, or None when nothing was written.
       stopped_early: why the run ended before total_steps (``qlearn.experiment.early_stop``),
         or None when it ran to the end.
+      env: the env object the run was given in Python, where config.json cannot name it
+        (``qlearn.envs.sources``); else None.
     """
 
     agent_config: Any  # DQNConfig or QTOptConfig
@@ -46,6 +48,7 @@ class TrainResult:
     best_params: Any
     run_dir: Path | None = None
     stopped_early: str | None = None
+    env: Any = None
 
     def policy(self, seed: int = 0, which: str = "final", key=None) -> Callable:
         """A jitted greedy policy for one seed, in NumPy as Gymnasium's ``step`` takes it:
@@ -58,7 +61,8 @@ class TrainResult:
         """
         key = jax.random.PRNGKey(seed) if key is None else key
         trainer = select.make_trainer(self.agent_config,
-                                      dataclasses.replace(self.train_config, offline=""))
+                                      dataclasses.replace(self.train_config, offline=""),
+                                      self.env)
         agent, obs_ndim = trainer.agent, len(trainer.observation_shape)
         one = jax.tree_util.tree_map(lambda x: x[seed], self.chosen_params(which))
         hyperparams = trainer.hyperparams
@@ -176,17 +180,19 @@ def _read_params(run_dir: Path, which: str, template, config: dict):
     return params
 
 
-def load_params(run_dir: str | Path, which: str = "final") -> tuple[Any, TrainConfig, Any]:
+def load_params(run_dir: str | Path, which: str = "final",
+                env=None) -> tuple[Any, TrainConfig, Any]:
     """(agent config, train config, parameters stacked over seeds) of a finished run, from
     config.json and the ``which`` ("final" or "best") parameter file alone; metrics.csv is
     not read. A corrupt final.msgpack falls back to best.msgpack, said in one line (a
-    QlearnWarning)."""
+    QlearnWarning). ``env``: as for ``load``."""
     if which not in CHECKPOINTS:
         raise ConfigError("which", which, f"allowed: {', '.join(CHECKPOINTS)}")
     run_dir = Path(run_dir)
     config = read_config(run_dir)
-    agent_config, train_config = configs_from_dict(config, run_dir)
-    trainer = select.make_trainer(agent_config, dataclasses.replace(train_config, offline=""))
+    agent_config, train_config = configs_from_dict(config, run_dir, env)
+    trainer = select.make_trainer(agent_config, dataclasses.replace(train_config, offline=""),
+                                  env)
     try:
         template = trainer.params_template()
     finally:
@@ -202,7 +208,7 @@ def load_params(run_dir: str | Path, which: str = "final") -> tuple[Any, TrainCo
         return agent_config, train_config, params
 
 
-def load(run_dir: str | Path) -> TrainResult:
+def load(run_dir: str | Path, env=None) -> TrainResult:
     """Reload a finished run: its configuration, metrics and final and best parameters.
 
     The configs are rebuilt from config.json, the metrics read from metrics.csv, and
@@ -215,6 +221,8 @@ def load(run_dir: str | Path) -> TrainResult:
     Args:
       run_dir: a run folder written by ``train`` (or ``resume``) that finished: it holds
         config.json, metrics.csv, final.msgpack and best.msgpack.
+      env: the env object the run trained on, when it was given as an object that
+        config.json cannot name (a lambda, an instance; ``qlearn.envs.sources``).
 
     Returns:
       TrainResult: the run's agent and train configs, its metrics rows, the final
@@ -229,12 +237,13 @@ def load(run_dir: str | Path) -> TrainResult:
     """
     run_dir = Path(run_dir)
     config = read_config(run_dir)
-    agent_config, train_config = configs_from_dict(config, run_dir)
-    trainer = select.make_trainer(agent_config, dataclasses.replace(train_config, offline=""))
+    agent_config, train_config = configs_from_dict(config, run_dir, env)
+    trainer = select.make_trainer(agent_config, dataclasses.replace(train_config, offline=""),
+                                  env)
     template = trainer.params_template()
     loaded = {which: _read_params(run_dir, which, template, config)
               for which in ("final", "best")}
     stopped = early_stop.read_stopped(run_dir)
     return TrainResult(agent_config, train_config, read_metrics(run_dir), loaded["final"],
                        loaded["best"], run_dir,
-                       stopped_early=None if stopped is None else stopped["reason"])
+                       stopped_early=None if stopped is None else stopped["reason"], env=env)

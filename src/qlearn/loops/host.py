@@ -69,6 +69,7 @@ def validate(agent_config, train_config: TrainConfig, env=None) -> None:
     probe = gymnasium_vector.env_factory(run.env if env is None else env,
                                          run.repeat_action_probability)()
     try:
+        gymnasium_vector.check_env(probe, run.env)
         build_agent(agent_config, spaces.from_gymnasium(probe.action_space), run.env)
         network = agent_config.network  # ReplayOptions (QT-Opt: MLP critics on flat obs)
         problem = check_observation(network, probe.observation_space.shape)

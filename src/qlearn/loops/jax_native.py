@@ -30,7 +30,7 @@ from qlearn.agents.algorithms import algorithm_of
 from qlearn.agents.registry import build_agent
 from qlearn.core import seeding
 from qlearn.diagnostics.overestimation import overestimation
-from qlearn.envs import registry, spaces
+from qlearn.envs import registry, sources, spaces
 from qlearn.errors import require
 from qlearn.loops import interfaces, offline, program_cache, rollout, skeleton
 from qlearn.loops.train_config import TrainConfig
@@ -45,8 +45,10 @@ def validate(agent_config, train_config: TrainConfig, env=None, env_params=None)
     """
     run = train_config
     if env is None:
-        require(isinstance(run.env, str) and run.env in registry.known_ids(), "env", run.env,
-                f"unknown environment; allowed: {', '.join(registry.known_ids())}")
+        require(isinstance(run.env, str) and (run.env in registry.known_ids()
+                                              or sources.builds_gymnax(run.env)), "env",
+                run.env, f"unknown environment; allowed: {', '.join(registry.known_ids())}, "
+                "or module:name of a gymnax env, its class or a factory")
     run.validate()
     require(run.eval_epsilon == 0, "eval_epsilon", run.eval_epsilon,
             "must be 0 on the jax_native loop (greedy evaluation); use --loop host")
