@@ -116,9 +116,11 @@ def add_parsers(sub, algo: str = "dqn") -> None:
                     "same spec into the same folder again skips finished trials and resumes "
                     "interrupted ones.")
     sweep.add_argument("spec", type=parse_path, metavar="SPEC")
-    sweep.add_argument("--backend", choices=("local", "ray"), default="local",
-                       help="local: trials one after another in this process; ray: each "
-                            "trial a Ray task (pip install 'qlearn[ray]') (default: local)")
+    sweep.add_argument("--backend", choices=("local", "ray", "vmap"), default=None,
+                       help="local: trials one after another here; ray: each a Ray task "
+                            "(pip install 'qlearn[ray]'); vmap: trials x seeds in one program "
+                            "per group differing only in floats (JAX-native envs) (default: "
+                            "the spec's backend, else local)")
     sweep.add_argument("--out", type=parse_path, default=None,
                        help="sweep folder (default: runs/sweep-<SPEC name>)")
     sweep.add_argument("--ray-address", default=None, metavar="ADDR",
@@ -324,7 +326,8 @@ def _cmd_sweep(args) -> int:
         result = api.sweep(args.spec, out, backend=args.backend, ray_address=args.ray_address,
                            num_cpus_per_trial=args.num_cpus_per_trial,
                            num_gpus_per_trial=args.num_gpus_per_trial,
-                           max_retries=args.max_retries, progress=not args.no_progress)
+                           max_retries=args.max_retries, progress=not args.no_progress,
+                           announce=lambda line: print(f"qlearn: {line}", file=sys.stderr))
     except TrainingInterrupted as stopped:
         print(f"qlearn: interrupted at step {stopped.step}; the sweep in {out} is incomplete; "
               f"continue it with the same command", file=sys.stderr)

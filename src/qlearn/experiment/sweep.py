@@ -16,6 +16,7 @@ A spec (YAML or JSON) names a base configuration, a search space and how to sear
       # random search: tau: {low: 0.01, high: 1.0, log: true}
     resources: {num_cpus: 1, num_gpus: 0}   # per trial, on Ray
     max_retries: 3                          # Ray: retries of a failed or killed trial
+    backend: vmap         # local (default), ray, or vmap (trials x seeds in one program)
 
 A grid is the cartesian product of the lists, in the order written (the last field
 varies fastest). A random search draws ``num_trials`` configurations with
@@ -52,8 +53,9 @@ from qlearn.experiment.run_folder import LOCK_NAME
 from qlearn.loops.train_config import TrainConfig
 
 SEARCHES = ("grid", "random")
+BACKENDS = ("local", "ray", "vmap")
 TOP_LEVEL = ("env", "algo", "seeds", "search", "num_trials", "seed", "base", "space",
-             "resources", "max_retries", "name")
+             "resources", "max_retries", "name", "backend")
 RESOURCES = ("num_cpus", "num_gpus")
 RANGE_KEYS = ("low", "high", "log")
 # TrainConfig fields a spec sets with its own top-level keys, never in base or space.
@@ -105,6 +107,7 @@ class Spec:
     num_gpus: float
     max_retries: int
     name: str = ""
+    backend: str = ""  # "" when the spec names none (the caller's, else "local")
     source: str = "spec"
 
     def as_dict(self) -> dict:
@@ -278,9 +281,13 @@ def parse_spec(data, source: str = "spec") -> Spec:
     name = data.get("name", "")
     if not isinstance(name, str):
         raise SpecError(source, "name", name, "must be a string")
+    backend = data.get("backend", "")
+    if "backend" in data and backend not in BACKENDS:
+        raise SpecError(source, "backend", backend, f"allowed: {', '.join(BACKENDS)}")
     return Spec(env=env, algo=algo, seeds=seeds, search=search, num_trials=num_trials,
                 seed=seed, base=resolved_base, space=resolved_space, num_cpus=num_cpus,
-                num_gpus=num_gpus, max_retries=max_retries, name=name, source=source)
+                num_gpus=num_gpus, max_retries=max_retries, name=name, backend=backend,
+                source=source)
 
 
 def _resource(source, key, value) -> float:
@@ -368,7 +375,7 @@ def record(spec: Spec, trials: list[Trial]) -> dict:
 
 
 # Keys of a spec that do not change any trial's results: a re-run may change them.
-_SCHEDULING = ("num_cpus", "num_gpus", "max_retries", "name")
+_SCHEDULING = ("num_cpus", "num_gpus", "max_retries", "name", "backend")
 
 
 def _results_part(data: dict) -> dict:

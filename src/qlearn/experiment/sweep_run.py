@@ -1,7 +1,8 @@
 """Running a sweep (``qlearn.api.sweep``): every trial's folder written by this process
 from the trials' events, locally or with the trials as Ray tasks
-(``qlearn.distributed.ray_sweep``). The spec, its expansion and the results table are
-``qlearn.experiment.sweep``'s."""
+(``qlearn.distributed.ray_sweep``), or from the groups of trials trained as one program
+each (the vmap backend: ``qlearn.experiment.sweep_vmap``). The spec, its expansion and
+the results table are ``qlearn.experiment.sweep``'s."""
 
 from __future__ import annotations
 
@@ -11,13 +12,14 @@ import functools
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import jax
 import numpy as np
 
 from qlearn.agents.registry import algo_name, config_class
 from qlearn.errors import ConfigError, TrainingDiverged, is_int, is_number, require
-from qlearn.experiment import checkpoint, sweep as sweeps
+from qlearn.experiment import checkpoint, sweep as sweeps, sweep_vmap
 from qlearn.experiment.compile_cache import enable_compilation_cache
 from qlearn.experiment.configs import make_configs
 from qlearn.experiment.driver import checkpoint_files, hold_run_folder, newest_intact, \
@@ -110,11 +112,11 @@ def _run_local(jobs, on_event, on_done) -> None:
         on_done(name, outcome)
 
 
-def run_sweep(spec, out: str | Path, *, backend: str = "local",
+def run_sweep(spec, out: str | Path, *, backend: str | None = None,
               ray_address: str | None = None, num_cpus_per_trial: float | None = None,
               num_gpus_per_trial: float | None = None, max_retries: int | None = None,
               progress: bool = False, tensorboard: bool = True,
-              _crash_once=()) -> SweepResult:
+              announce: Callable[[str], None] | None = None, _crash_once=()) -> SweepResult:
     """A grid or random search over config values x seeds, in one folder.
 
     Each trial is one configuration with all its seeds vmapped in one program, in its own
@@ -127,31 +129,37 @@ def run_sweep(spec, out: str | Path, *, backend: str = "local",
     Args:
       spec: a spec file (YAML or JSON), or spec data (a dict), or a parsed ``Spec``.
       out: the sweep folder.
-      backend: "local" (the trials one after another in this process) or "ray" (each a
-        Ray task; ``pip install 'qlearn[ray]'``). Either way only this process writes.
+      backend: "local" (the trials one after another in this process), "ray" (each a
+        Ray task; ``pip install 'qlearn[ray]'``) or "vmap" (trials x seeds in one
+        compiled program per group of trials that differ only in float fields, in this
+        process: ``qlearn.experiment.sweep_vmap``; JAX-native envs only). Default: the
+        spec's ``backend``, else "local". Either way only this process writes.
       ray_address: a Ray cluster to use (default $RAY_ADDRESS, else a local instance).
       num_cpus_per_trial: replaces the spec's CPUs per trial (Ray only).
       num_gpus_per_trial: replaces the spec's GPUs per trial (Ray only).
       max_retries: replaces the spec's retries of a failed trial (Ray only).
       progress: show a progress bar of the env steps of all trials.
       tensorboard: write TensorBoard files into the trial folders.
+      announce: called with a one-line summary of the vmap backend's plan (how many
+        programs it compiles) before anything compiles.
     Returns:
       SweepResult.
     Raises:
       ConfigError (SpecError): a bad spec, trial configuration, backend or folder.
       TrainingInterrupted: SIGINT/SIGTERM on the local backend (checkpoint written).
     """
-    if backend not in ("local", "ray"):
-        raise ConfigError("backend", backend, "allowed: local, ray")
+    if backend is not None and backend not in sweeps.BACKENDS:
+        raise ConfigError("backend", backend, f"allowed: {', '.join(sweeps.BACKENDS)}")
+    if isinstance(spec, dict):
+        spec = sweeps.parse_spec(spec)
+    elif not isinstance(spec, sweeps.Spec):
+        spec = sweeps.load_spec(spec)
+    backend = backend or spec.backend or "local"
     if backend == "ray":
         from qlearn.distributed import ray_runtime, ray_sweep
 
         ray_sweep.require()
         ray_runtime.check_address(ray_runtime.address_or_env(ray_address))
-    if isinstance(spec, dict):
-        spec = sweeps.parse_spec(spec)
-    elif not isinstance(spec, sweeps.Spec):
-        spec = sweeps.load_spec(spec)
     for name, value in (("num_cpus_per_trial", num_cpus_per_trial),
                         ("num_gpus_per_trial", num_gpus_per_trial)):
         require(value is None or (is_number(value) and value >= 0), name, value,
@@ -169,11 +177,17 @@ def run_sweep(spec, out: str | Path, *, backend: str = "local",
             field = error.field if error.field in ("env", "num_seeds") else \
                 f"{section}.{error.field}"
             raise sweeps.SpecError(spec.source, field, error.value, error.allowed) from None
+    if backend == "vmap" and (problem := sweep_vmap.loop_problem(configs)):
+        raise sweeps.SpecError(spec.source, "backend", "vmap", f"needs every trial on a "
+                               f"JAX-native env (loop jax_native); trial {problem[0]!r} "
+                               f"{problem[1]}; use backend local or ray")
     out = check_output_path(out)
     with hold_run_folder(out), contextlib.ExitStack() as locks:
         sweeps.check_folder(out, spec, trials)
         write_atomic(out / "sweep.json",
                      json.dumps(sweeps.record(spec, trials), indent=2).encode())
+        if backend == "vmap":
+            return _run_vmap(spec, trials, configs, out, progress, tensorboard, announce)
         return _run_trials(spec, trials, configs, out, backend, ray_address,
                            num_cpus_per_trial, num_gpus_per_trial, max_retries, progress,
                            tensorboard, _crash_once, locks)
@@ -243,5 +257,31 @@ def _run_trials(spec, trials, configs, out, backend, ray_address, num_cpus_per_t
     finally:
         for folder in folders.values():
             folder.close()
+    table = sweeps.write_results(out, spec, trials, runs)[0] if runs else []
+    return SweepResult(table, runs, failed, out, starts)
+
+
+def _run_vmap(spec, trials, configs, out, progress, tensorboard, announce) -> SweepResult:
+    """``run_sweep`` on the vmap backend, once the sweep folder is checked and held."""
+    runs, failed, starts, todo = {}, {}, {}, []
+    for trial in trials:
+        run_dir = out / "runs" / trial.folder
+        if unfinished(run_dir):
+            todo.append(trial)
+        else:
+            runs[trial.label] = read_metrics(run_dir)
+    groups = sweep_vmap.fit_groups(sweep_vmap.plan_groups(todo, configs), configs)
+    if announce is not None and groups:
+        sizes = ", ".join(str(len(members)) for members, _ in groups)
+        announce(f"vmap backend: {len(todo)} trial(s) x {spec.seeds} seed(s) in "
+                 f"{len(groups)} compiled program(s) (trials per program: {sizes})"
+                 + (f"; {len(runs)} finished trial(s) skipped" if runs else ""))
+
+    def on_done(label, outcome):
+        (failed if isinstance(outcome, str) else runs)[label] = outcome
+
+    sweep_vmap.run_groups(groups, configs, out, progress, tensorboard,
+                          lambda label, step: starts.setdefault(label, []).append(step),
+                          on_done)
     table = sweeps.write_results(out, spec, trials, runs)[0] if runs else []
     return SweepResult(table, runs, failed, out, starts)

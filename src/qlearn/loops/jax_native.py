@@ -92,6 +92,9 @@ class JaxNativeTrainer(interfaces.Trainer):
     module docstring. Configs must be validated (``validate``; ``make_trainer`` does)."""
 
     resumable = True
+    # vmap axis of the hyperparams in the programs of every seed: None (shared by the
+    # seeds); 0 in a sweep group (``qlearn.loops.sweep_group``: one value per seed)
+    hyperparams_axis = None
 
     def __init__(self, agent_config, train_config: TrainConfig, env=None, env_params=None):
         # what the traced programs close over, for qlearn.loops.program_cache: the configs
@@ -364,20 +367,25 @@ class JaxNativeTrainer(interfaces.Trainer):
     def _over_seeds(self, fn, in_axes):
         return skeleton.over_seeds(fn, self.train_config.num_seeds, in_axes)
 
+    def _seed_keys(self, seed):
+        """The key of every seed from the base seed (traced)."""
+        return seeding.seed_keys(seed, self.train_config.num_seeds)
+
     def _init_program(self):
         """The init of every seed, from the base seed (an int32 scalar): the seeds' keys
         are split inside the program, not by eager ops that would compile on their own."""
         if self._init is None:
-            num_seeds, init = self.train_config.num_seeds, self._over_seeds(self.init, (0, None))
+            init = self._over_seeds(self.init, (0, self.hyperparams_axis))
             self._init = program_cache.cached_jit(
-                lambda seed, hyperparams: init(seeding.seed_keys(seed, num_seeds), hyperparams),
+                lambda seed, hyperparams: init(self._seed_keys(seed), hyperparams),
                 "init", self._program_key, compiler_options=skeleton.RUN_ONCE_COMPILER_OPTIONS)
         return self._init
 
     def _chunk_program(self):
         if self._run_chunk is None:
             self._run_chunk = program_cache.cached_jit(
-                self._over_seeds(self.chunk, (0, None, None)), "chunk", self._program_key,
+                self._over_seeds(self.chunk, (0, self.hyperparams_axis, None)), "chunk",
+                self._program_key,
                 donate_argnums=0)
         return self._run_chunk
 

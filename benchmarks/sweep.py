@@ -1,0 +1,83 @@
+"""A 16-configuration CartPole grid, per-trial backend against the vmap backend.
+
+The grid: 4 learning rates x 4 Polyak taus (every float, so ``--backend vmap`` trains
+it as one program) x 2 seeds, 20k env steps per trial, DQN's defaults otherwise. Each
+backend runs ``qlearn sweep`` in a fresh process, back to back, into its own folder and
+(with ``--cold``, the default) its own empty compilation cache; ``--warm`` then runs each
+again into a new folder on the cache it filled. Prints one JSON line per run (wall
+seconds from process start to exit, trials per minute) and the ratio per-trial / vmap,
+and checks that both gave the same table.
+
+    python benchmarks/sweep.py                 # cold caches, then warm
+    python benchmarks/sweep.py --steps 5000    # a quicker look
+
+Wall-clock on whatever machine runs this; on a shared machine say so with the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+LEARNING_RATES = [3e-2, 1e-2, 3e-3, 1e-3]
+TAUS = [1.0, 0.1, 0.03, 0.01]
+
+
+def spec(steps: int, seeds: int) -> dict:
+    return {"name": "benchmark-grid", "env": "CartPole-v1", "seeds": seeds,
+            "base": {"total_steps": steps, "eval_period": max(steps // 10, 1),
+                     "checkpoint_period": steps, "target_update_period": 100},
+            "space": {"learning_rate": LEARNING_RATES, "tau": TAUS}}
+
+
+def run(backend: str, spec_path: Path, out: Path, cache: Path) -> dict:
+    """One ``qlearn sweep`` in a fresh interpreter; its wall seconds and trials/min."""
+    env = {**os.environ, "QLEARN_CACHE_DIR": str(cache)}
+    began = time.perf_counter()
+    done = subprocess.run([sys.executable, "-m", "qlearn", "sweep", str(spec_path), "--out",
+                           str(out), "--backend", backend, "--no-progress"], env=env,
+                          capture_output=True, text=True)
+    wall = time.perf_counter() - began
+    if done.returncode != 0:
+        raise SystemExit(f"{backend}: exit {done.returncode}\n{done.stderr[-2000:]}")
+    trials = len(LEARNING_RATES) * len(TAUS)
+    return {"backend": backend, "wall_s": round(wall, 2),
+            "trials_per_min": round(60 * trials / wall, 2),
+            "note": done.stderr.strip().splitlines()[0] if done.stderr.strip() else ""}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=20_000)
+    parser.add_argument("--seeds", type=int, default=2)
+    parser.add_argument("--no-warm", dest="warm", action="store_false",
+                        help="skip the second, warm-cache run of each backend")
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as folder:
+        folder = Path(folder)
+        spec_path = folder / "grid.json"
+        spec_path.write_text(json.dumps(spec(args.steps, args.seeds)))
+        results = {}
+        for phase in ("cold", "warm") if args.warm else ("cold",):
+            for backend in ("local", "vmap"):
+                record = run(backend, spec_path, folder / f"{backend}-{phase}",
+                             folder / f"cache-{backend}")
+                record["cache"] = phase
+                results[(backend, phase)] = record
+                print(json.dumps(record), flush=True)
+            local, vmap = results[("local", phase)], results[("vmap", phase)]
+            same = (folder / f"local-{phase}" / "table.csv").read_text() == \
+                (folder / f"vmap-{phase}" / "table.csv").read_text()
+            print(json.dumps({"cache": phase, "ratio_local_over_vmap":
+                              round(local["wall_s"] / vmap["wall_s"], 2),
+                              "same_table": same}), flush=True)
+
+
+if __name__ == "__main__":
+    main()
