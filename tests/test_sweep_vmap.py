@@ -80,8 +80,7 @@ def test_trial_folders_are_run_folders_and_the_table_is_written(vmap_sweep, caps
     for name in ("sweep.json", "table.csv", "table.md", "learning_curves.png",
                  "return_and_q.png"):
         assert (out / name).exists(), name
-    assert not (out / sweep_vmap.GROUPS_FOLDER).exists() or \
-        not any((out / sweep_vmap.GROUPS_FOLDER).iterdir())
+    assert not (out / sweep_vmap.GROUPS_FOLDER).exists()  # the group run, split, removed
     assert [e["configuration"] for e in vmap_sweep.table] == ["learning_rate=0.01",
                                                               "learning_rate=0.003"]
     for entry in vmap_sweep.table:
@@ -132,6 +131,18 @@ def test_interrupted_vmap_sweep_resumes_exactly(vmap_sweep, tmp_path, monkeypatc
     # a finished vmapped sweep run again trains nothing
     again = api.sweep(SPEC, out, tensorboard=False)
     assert again.starts == {} and set(again.runs) == set(result.runs)
+
+
+@pytest.mark.edge
+def test_a_diverging_trial_fails_alone_and_its_group_trains_on(vmap_sweep, tmp_path):
+    spec = {**SPEC, "base": {**BASE, "max_grad_norm": float("inf")},
+            "space": {"learning_rate": [1e30, 1e-2]}}
+    result = api.sweep(spec, tmp_path / "sweep", tensorboard=False)
+    assert list(result.failed) == ["learning_rate=1e+30"]
+    assert "training diverged" in result.failed["learning_rate=1e+30"]
+    assert "now 1e+30" in result.failed["learning_rate=1e+30"]
+    assert [e["configuration"] for e in result.table] == ["learning_rate=0.01"]
+    assert not (tmp_path / "sweep" / sweep_vmap.GROUPS_FOLDER).exists()
 
 
 def _configs(spec_data):

@@ -122,16 +122,17 @@ def run_groups(groups, configs, out: Path, progress: bool, tensorboard: bool,
                 members = []
             except TrainingDiverged as error:
                 trial = members[error.seed // trainer.seeds_per_trial]
-                agent_config = configs[trial.label][0]
+                fields = dataclasses.asdict(configs[trial.label][0])  # the trial's values
                 on_done(trial.label, str(TrainingDiverged(
                     error.step, error.quantity, error.seed % trainer.seeds_per_trial, None,
-                    {name: getattr(agent_config, name) for name in ("learning_rate",
-                                                                    "max_grad_norm")})))
+                    {name: fields[name] for name in error.settings if name in fields})))
                 members.remove(trial)
             finally:
                 trainer.close()
                 trainer = None
             shutil.rmtree(folder, ignore_errors=True)
+    if (Path(out) / GROUPS_FOLDER).exists() and not any((Path(out) / GROUPS_FOLDER).iterdir()):
+        (Path(out) / GROUPS_FOLDER).rmdir()
 
 
 def _train_group(trainer, folder: Path, progress: bool) -> int:
