@@ -25,8 +25,9 @@ BASE = dict(total_steps=2000, eval_period=1000, checkpoint_period=1000, num_eval
             epsilon_decay_steps=1500)
 SPEC = {"env": "CartPole-v1", "seeds": 2, "base": BASE, "backend": "vmap",
         "space": {"learning_rate": [1e-2, 3e-3]}}
-# the same first trial beside another learning rate
-OTHER = {**SPEC, "space": {"learning_rate": [1e-2, 1e-4]}}
+# the same trial beside another learning rate, and in the other place of the program (a
+# float read from the first trial's config instead of the traced values would show)
+OTHER = {**SPEC, "space": {"learning_rate": [1e-4, 1e-2]}}
 
 
 def _per_seed(rows):
@@ -61,10 +62,12 @@ def test_a_trials_course_does_not_depend_on_the_other_trials_values(vmap_sweep, 
     other = api.sweep(OTHER, tmp_path / "sweep", tensorboard=False)
     label = "learning_rate=0.01"
     _same_rows(vmap_sweep.runs[label], other.runs[label])
-    folder = sweeps.expand(sweeps.parse_spec(SPEC))[0].folder
+    mine = sweeps.expand(sweeps.parse_spec(SPEC))[0].folder
+    theirs = sweeps.expand(sweeps.parse_spec(OTHER))[1].folder
+    assert mine != theirs  # a trial's folder is named by its place in its own sweep
     for name in ("final.msgpack", "best.msgpack"):
-        assert (vmap_sweep.out / "runs" / folder / "checkpoints" / name).read_bytes() == \
-            (other.out / "runs" / folder / "checkpoints" / name).read_bytes()
+        assert (vmap_sweep.out / "runs" / mine / "checkpoints" / name).read_bytes() == \
+            (other.out / "runs" / theirs / "checkpoints" / name).read_bytes()
     # and the trials do differ (their learning rates are used)
     assert _per_seed(vmap_sweep.runs["learning_rate=0.003"]) != \
         _per_seed(other.runs["learning_rate=0.0001"])
@@ -143,6 +146,21 @@ def test_a_diverging_trial_fails_alone_and_its_group_trains_on(vmap_sweep, tmp_p
     assert "now 1e+30" in result.failed["learning_rate=1e+30"]
     assert [e["configuration"] for e in result.table] == ["learning_rate=0.01"]
     assert not (tmp_path / "sweep" / sweep_vmap.GROUPS_FOLDER).exists()
+
+
+@pytest.mark.edge
+def test_cli_backend_vmap_says_how_many_programs_and_prints_the_table(tmp_path, capsys):
+    path = tmp_path / "spec.json"
+    path.write_text(json.dumps({k: v for k, v in SPEC.items() if k != "backend"}
+                               | {"space": {"learning_rate": [1e-2]}}))
+    out = tmp_path / "sweep"
+    assert main(["sweep", str(path), "--backend", "vmap", "--out", str(out),
+                 "--no-progress"]) == 0
+    printed = capsys.readouterr()
+    assert "qlearn: vmap backend: 1 trial(s) x 2 seed(s) in 1 compiled program(s)" in \
+        printed.err
+    assert "| learning_rate=0.01 | 2 |" in printed.out and "1 of 1 trials done" in printed.out
+    assert api.load(out / "runs" / "000-learning_rate=0.01").train_config.num_seeds == 2
 
 
 def _configs(spec_data):
