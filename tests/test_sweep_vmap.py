@@ -7,6 +7,7 @@ specs are one-line errors before anything compiles."""
 import json
 import math
 import os
+import shutil
 import signal
 
 import pytest
@@ -161,6 +162,25 @@ def test_cli_backend_vmap_says_how_many_programs_and_prints_the_table(tmp_path, 
         printed.err
     assert "| learning_rate=0.01 | 2 |" in printed.out and "1 of 1 trials done" in printed.out
     assert api.load(out / "runs" / "000-learning_rate=0.01").train_config.num_seeds == 2
+
+
+@pytest.mark.edge
+def test_rerun_groups_new_trials_and_resumes_a_trial_with_its_own_checkpoint(vmap_sweep,
+                                                                            tmp_path):
+    out = tmp_path / "sweep"
+    shutil.copytree(vmap_sweep.out, out)
+    first, second = sweeps.expand(sweeps.parse_spec(SPEC))
+    shutil.rmtree(out / "runs" / first.folder)  # never started
+    for name in ("final.msgpack", "best.msgpack"):  # its final checkpoint kept
+        (out / "runs" / second.folder / "checkpoints" / name).unlink()
+    lines = []
+    result = api.sweep(SPEC, out, tensorboard=False, announce=lines.append)
+    final_step = int(vmap_sweep.runs[second.label][-1]["step"])
+    assert result.starts == {first.label: [0], second.label: [final_step]}
+    assert lines == ["vmap backend: 1 trial(s) x 2 seed(s) in 1 compiled program(s) "
+                     "(trials per program: 1); 1 resumed from their own checkpoints one by one"]
+    _same_rows(vmap_sweep.runs[second.label], result.runs[second.label])
+    assert len(result.runs[first.label]) == 2 * 2 and not result.failed
 
 
 def _configs(spec_data):

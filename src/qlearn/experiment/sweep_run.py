@@ -187,7 +187,8 @@ def run_sweep(spec, out: str | Path, *, backend: str | None = None,
         write_atomic(out / "sweep.json",
                      json.dumps(sweeps.record(spec, trials), indent=2).encode())
         if backend == "vmap":
-            return _run_vmap(spec, trials, configs, out, progress, tensorboard, announce)
+            return _run_vmap(spec, trials, configs, out, progress, tensorboard, announce,
+                             locks)
         return _run_trials(spec, trials, configs, out, backend, ray_address,
                            num_cpus_per_trial, num_gpus_per_trial, max_retries, progress,
                            tensorboard, _crash_once, locks)
@@ -261,21 +262,32 @@ def _run_trials(spec, trials, configs, out, backend, ray_address, num_cpus_per_t
     return SweepResult(table, runs, failed, out, starts)
 
 
-def _run_vmap(spec, trials, configs, out, progress, tensorboard, announce) -> SweepResult:
-    """``run_sweep`` on the vmap backend, once the sweep folder is checked and held."""
-    runs, failed, starts, todo = {}, {}, {}, []
+def _run_vmap(spec, trials, configs, out, progress, tensorboard, announce,
+              locks) -> SweepResult:
+    """``run_sweep`` on the vmap backend, once the sweep folder is checked and held. A
+    trial whose own folder holds checkpoints (another backend's, or a split cut short)
+    resumes from them on the local backend; the other unfinished trials are grouped."""
+    runs, failed, starts, todo, resumed = {}, {}, {}, [], []
     for trial in trials:
         run_dir = out / "runs" / trial.folder
-        if unfinished(run_dir):
-            todo.append(trial)
-        else:
+        if not unfinished(run_dir):
             runs[trial.label] = read_metrics(run_dir)
+        else:
+            (resumed if checkpoint_files(run_dir) else todo).append(trial)
     groups = sweep_vmap.fit_groups(sweep_vmap.plan_groups(todo, configs), configs)
     if announce is not None and groups:
         sizes = ", ".join(str(len(members)) for members, _ in groups)
         announce(f"vmap backend: {len(todo)} trial(s) x {spec.seeds} seed(s) in "
                  f"{len(groups)} compiled program(s) (trials per program: {sizes})"
-                 + (f"; {len(runs)} finished trial(s) skipped" if runs else ""))
+                 + (f"; {len(runs)} finished trial(s) skipped" if runs else "")
+                 + (f"; {len(resumed)} resumed from their own checkpoints one by one"
+                    if resumed else ""))
+    if resumed:
+        part = _run_trials(spec, resumed, configs, out, "local", None, None, None, None,
+                           progress, tensorboard, (), locks)
+        runs.update(part.runs)
+        failed.update(part.failed)
+        starts.update(part.starts)
 
     def on_done(label, outcome):
         (failed if isinstance(outcome, str) else runs)[label] = outcome
