@@ -17,7 +17,7 @@ from qlearn.cli import main
 from qlearn.errors import ConfigError, ResourceError, TrainingInterrupted
 from qlearn.experiment import driver, sweep as sweeps, sweep_vmap
 from qlearn.experiment.configs import make_configs
-from qlearn.experiment.run_folder import METRIC_COLUMNS, read_metrics
+from qlearn.experiment.run_folder import METRIC_COLUMNS
 from qlearn.agents.registry import config_class
 
 # Short CartPole runs: 2 evaluations and 2 checkpoints per trial, 2 vmapped seeds.
