@@ -49,6 +49,13 @@ def test_discrete_observations_are_one_hot_and_box_of_any_shape_trains(tmp_path)
     images = qlearn.train(env=lambda: _Env(grid), **SHORT)
     assert images.metrics[-1]["eval_return_mean"] == 0.0
 
+    class Local(_Env):  # a class without an import path is called, not copied
+        def __init__(self):
+            super().__init__(gym.spaces.Box(0.0, 1.0, (2,), np.float32))
+
+    local = qlearn.train(env=Local, **SHORT)
+    assert local.train_config.env == f"given:{__name__}.{Local.__qualname__}"
+
 
 @pytest.mark.parametrize("space,kind", [
     (gym.spaces.Dict({"a": gym.spaces.Box(0, 1, (2,))}), "Dict"),

@@ -89,14 +89,18 @@ def builds_gymnax(env_id: str) -> bool:
     """Whether a ``module:name`` id names a gymnax env, its class or a factory of one
     (a factory is called once to see what it builds)."""
     found = attribute(env_id)
-    if found is None:
-        return False
-    if is_gymnax(found) or (isinstance(found, type) and hasattr(found, "step_env")):
+    return found is not None and gives_gymnax(found)
+
+
+def gives_gymnax(obj) -> bool:
+    """Whether an env object, class or factory is (or builds) a gymnax env; a factory
+    function is called once to see."""
+    if is_gymnax(obj) or (isinstance(obj, type) and hasattr(obj, "step_env")):
         return True
-    if isinstance(found, type) or not callable(found):
+    if isinstance(obj, type) or not callable(obj) or hasattr(obj, "step"):
         return False
     try:
-        return is_gymnax(found())
+        return is_gymnax(obj())
     except Exception:  # noqa: BLE001  (the host loop's checks report what the call raises)
         return False
 
@@ -113,18 +117,23 @@ def host_env(obj):
             raise ConfigError("env", describe(obj), "a vector env needs its env_fns (a "
                               "SyncVectorEnv or AsyncVectorEnv) to build evaluation envs")
         return fns[0], obj
-    if callable(obj) and not hasattr(obj, "step"):
+    if _is_factory(obj):
         return obj, None
     import copy
 
     return (lambda: copy.deepcopy(obj)), None
 
 
+def _is_factory(obj) -> bool:
+    """A class or a callable that is not itself an env (an env instance has ``step``)."""
+    return isinstance(obj, type) or (callable(obj) and not hasattr(obj, "step"))
+
+
 def describe(obj) -> str:
     """The ``given:...`` string config.json records for an object without an import path."""
     if isinstance(obj, tuple) and obj:
         obj = obj[0]
-    if callable(obj) and not hasattr(obj, "step") and hasattr(obj, "__qualname__"):
+    if _is_factory(obj) and hasattr(obj, "__qualname__"):
         return f"{GIVEN}{obj.__module__}.{obj.__qualname__}"
     cls = type(obj)
     return f"{GIVEN}{cls.__module__}.{cls.__qualname__} instance"

@@ -196,7 +196,7 @@ def _given_env(options: dict):
     if path is not None:
         return None
     if (options.get("loop") or "auto") == "auto":
-        options["loop"] = "jax_native" if sources.is_gymnax(env) else "host"
+        options["loop"] = "jax_native" if sources.gives_gymnax(env) else "host"
     count = getattr(env, "num_envs", None)
     if isinstance(count, int):  # a gymnasium VectorEnv trains as it is
         require(options.get("num_envs") in (None, count), "num_envs",
