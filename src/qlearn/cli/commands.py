@@ -109,7 +109,7 @@ def add_parsers(sub, algo: str = "dqn") -> None:
     compare.add_argument("--no-progress", action="store_true")
 
     sweep = sub.add_parser(
-        "sweep", help="a grid or random search from a spec file, locally or on Ray",
+        "sweep", help="a grid, random or Optuna search from a spec file, locally or on Ray",
         description="Train every trial of SPEC (YAML or JSON; see examples/sweep_cartpole.yaml "
                     "and qlearn.experiment.sweep), each a vmapped batch of seeds, and write "
                     "one folder: table.csv, table.md, figures and runs/<trial>/. Running the "

@@ -1,13 +1,16 @@
-"""Sweep specs: parsing and validation, trial expansion, the sweep folder and its table.
+"""Sweep specs: parsing and validation, trial expansion and the sweep folder.
 
 A spec (YAML or JSON) names a base configuration, a search space and how to search it::
 
     env: CartPole-v1          # the environment of every trial
     algo: dqn                 # dqn (default), pqn or qt_opt
     seeds: 2                  # seeds per trial, vmapped in one program
-    search: grid              # grid (the cartesian product) or random
-    num_trials: 8             # random search only: how many configurations to draw
-    seed: 0                   # random search only: the seed of the draws
+    search: grid              # grid (the cartesian product), random or optuna
+    num_trials: 8             # random and optuna: how many configurations to try
+    seed: 0                   # random and optuna: the seed of the draws (TPE's)
+    pruner: median            # optuna only: median (default), hyperband or none
+    objective: final_return   # optuna only: final_return (default) or auc_return
+    direction: maximize       # optuna only: maximize (default) or minimize
     base:                     # fixed values of any agent or TrainConfig field
       total_steps: 4000
     space:                    # field -> list of values, or (random) a range
@@ -22,6 +25,7 @@ A grid is the cartesian product of the lists, in the order written (the last fie
 varies fastest). A random search draws ``num_trials`` configurations with
 ``numpy.random.default_rng(seed)``: from a list uniformly, from a range uniformly or
 (``log: true``) log-uniformly; an integer field's range draws integers in [low, high].
+An Optuna search draws from the same lists and ranges (``qlearn.experiment.sweep_optuna``).
 
 The sweep folder::
 
@@ -52,10 +56,16 @@ from qlearn.experiment.compare import value_label
 from qlearn.experiment.run_folder import LOCK_NAME
 from qlearn.loops.train_config import TrainConfig
 
-SEARCHES = ("grid", "random")
+SEARCHES = ("grid", "random", "optuna")
 BACKENDS = ("local", "ray", "vmap")
 TOP_LEVEL = ("env", "algo", "seeds", "search", "num_trials", "seed", "base", "space",
-             "resources", "max_retries", "name", "backend")
+             "resources", "max_retries", "name", "backend", "pruner", "objective",
+             "direction")
+_DRAWN = ("random", "optuna")  # the searches that draw num_trials configurations
+# search: optuna's own keys -> what they allow (the first is the default)
+OPTUNA_KEYS = {"pruner": ("median", "hyperband", "none"),
+               "objective": ("final_return", "auc_return"),
+               "direction": ("maximize", "minimize")}
 RESOURCES = ("num_cpus", "num_gpus")
 RANGE_KEYS = ("low", "high", "log")
 # TrainConfig fields a spec sets with its own top-level keys, never in base or space.
@@ -108,6 +118,7 @@ class Spec:
     max_retries: int
     name: str = ""
     backend: str = ""  # "" when the spec names none (the caller's, else "local")
+    optuna: dict = dataclasses.field(default_factory=dict)  # pruner, objective, direction
     source: str = "spec"
 
     def as_dict(self) -> dict:
@@ -216,14 +227,14 @@ def parse_spec(data, source: str = "spec") -> Spec:
     search = data.get("search", "grid")
     if search not in SEARCHES:
         raise SpecError(source, "search", search, f"allowed: {', '.join(SEARCHES)}")
-    if search == "random":
+    if search in _DRAWN:
         if "num_trials" not in data:
-            raise SpecError(source, "num_trials", None, "required by search: random "
+            raise SpecError(source, "num_trials", None, f"required by search: {search} "
                             "(an integer >= 1)")
         num_trials = _integer(source, "num_trials", data["num_trials"], 1)
     elif "num_trials" in data:
-        raise SpecError(source, "num_trials", data["num_trials"],
-                        "only for search: random (a grid has as many trials as combinations)")
+        raise SpecError(source, "num_trials", data["num_trials"], "only for search: random "
+                        "or optuna (a grid has as many trials as combinations)")
     else:
         num_trials = 0
     seed = _integer(source, "seed", data.get("seed", 0), 0)
@@ -234,7 +245,7 @@ def parse_spec(data, source: str = "spec") -> Spec:
     space = data.get("space")
     if not isinstance(space, dict) or not space:
         raise SpecError(source, "space", space, "must be a non-empty mapping of field: "
-                        "list of values" + (" or {low, high, log}" if search == "random"
+                        "list of values" + (" or {low, high, log}" if search in _DRAWN
                                             else ""))
 
     def check_name(section, name):
@@ -260,7 +271,7 @@ def parse_spec(data, source: str = "spec") -> Spec:
             continue
         if not isinstance(values, list):
             raise SpecError(source, where, values, "must be a list of values"
-                            + (" or {low, high, log}" if search == "random" else ""))
+                            + (" or {low, high, log}" if search in _DRAWN else ""))
         if not values:
             raise SpecError(source, where, values, "must list at least one value")
         items = [_coerce(source, where, v, defaults[name]) for v in values]
@@ -287,7 +298,16 @@ def parse_spec(data, source: str = "spec") -> Spec:
     return Spec(env=env, algo=algo, seeds=seeds, search=search, num_trials=num_trials,
                 seed=seed, base=resolved_base, space=resolved_space, num_cpus=num_cpus,
                 num_gpus=num_gpus, max_retries=max_retries, name=name, backend=backend,
-                source=source)
+                optuna=_optuna_options(data, search, source), source=source)
+
+
+def _optuna_options(data: dict, search: str, source: str) -> dict:
+    for key in (k for k in OPTUNA_KEYS if k in data):
+        if search != "optuna":
+            raise SpecError(source, key, data[key], "only for search: optuna")
+        if data[key] not in OPTUNA_KEYS[key]:
+            raise SpecError(source, key, data[key], f"allowed: {', '.join(OPTUNA_KEYS[key])}")
+    return {k: data.get(k, v[0]) for k, v in OPTUNA_KEYS.items()} if search == "optuna" else {}
 
 
 def _resource(source, key, value) -> float:
@@ -298,10 +318,10 @@ def _resource(source, key, value) -> float:
 
 
 def _parse_range(source, where, values: dict, default, search) -> dict:
-    """A random-search range {low, high, log} of a number field."""
-    if search != "random":
-        raise SpecError(source, where, values, "a range is only for search: random; a grid "
-                        "takes a list of values")
+    """A range {low, high, log} of a number field (random and optuna searches)."""
+    if search not in _DRAWN:
+        raise SpecError(source, where, values, "a range is only for search: random or "
+                        "optuna; a grid takes a list of values")
     for key in values:
         if key not in RANGE_KEYS:
             raise SpecError(source, f"{where}.{key}", values[key],
@@ -322,7 +342,8 @@ def _parse_range(source, where, values: dict, default, search) -> dict:
     return {"low": low, "high": high, "log": log, "integer": isinstance(default, int)}
 
 
-def _label(value) -> str:
+def value_text(value) -> str:
+    """A searched value as labels and tables show it."""
     return value_label(value, float_digits=4)
 
 
@@ -351,15 +372,20 @@ def expand(spec: Spec) -> list[Trial]:
                   for _ in range(spec.num_trials)]
     trials, seen = [], set()
     for index, combo in enumerate(combos):
-        overrides = dict(zip(names, combo))
-        label = ", ".join(f"{n}={_label(v)}" for n, v in overrides.items())
-        if label in seen:  # a random search drew the same configuration again
-            label += f" (trial {index})"
-        seen.add(label)
-        folder = f"{index:03d}-" + "".join(
-            c if c.isalnum() or c in "._=-" else "_" for c in label.replace(", ", "-"))
-        trials.append(Trial(index, overrides, label, folder))
+        trials.append(make_trial(index, dict(zip(names, combo)), seen))
     return trials
+
+
+def make_trial(index: int, overrides: dict, seen: set) -> Trial:
+    """The trial ``index`` with these values: its label (made unique against ``seen``,
+    to which it is added: a search may draw a configuration again) and folder name."""
+    label = ", ".join(f"{n}={value_text(v)}" for n, v in overrides.items())
+    if label in seen:
+        label += f" (trial {index})"
+    seen.add(label)
+    folder = f"{index:03d}-" + "".join(
+        c if c.isalnum() or c in "._=-" else "_" for c in label.replace(", ", "-"))
+    return Trial(index, overrides, label, folder)
 
 
 def options(spec: Spec, trial: Trial) -> dict:
@@ -404,28 +430,3 @@ def check_folder(out: Path, spec: Spec, trials: list[Trial]) -> bool:
         raise SpecError(spec.source, "out", str(out), "holds another sweep (its sweep.json "
                         "differs from this spec); choose another folder")
     return True
-
-
-def write_results(out: Path, spec: Spec, trials: list[Trial],
-                  runs: dict[str, list[dict]]) -> tuple[list[dict], str]:
-    """Write table.csv, table.md and the figures for the finished trials.
-
-    ``runs``: trial label -> its metrics rows (trials missing from it are left out).
-    Returns (the table, its Markdown text).
-    """
-    from qlearn.experiment.compare import figure_return_and_q, summarise, write_table
-    from qlearn.experiment.plots import learning_curves
-
-    out = Path(out)
-    done = [t for t in trials if t.label in runs]
-    ordered = {t.label: runs[t.label] for t in done}
-    table = summarise(ordered, summaries=("final_return", "auc_return"))
-    for entry, trial in zip(table, done):
-        entry.update({"folder": f"runs/{trial.folder}"})
-        entry.update({name: _label(v) for name, v in trial.overrides.items()})
-    text = write_table(table, out, summaries=("final_return", "auc_return"))
-    learning_curves(ordered, out / "learning_curves.png",
-                    title=f"{spec.name + ': ' if spec.name else ''}sweep on {spec.env}")
-    figure_return_and_q(ordered, out / "return_and_q.png",
-                        legend_title=f"trials on {spec.env}")
-    return table, text

@@ -1,8 +1,9 @@
 """Running a sweep (``qlearn.api.sweep``): every trial's folder written by this process
 from the trials' events, locally or with the trials as Ray tasks
-(``qlearn.distributed.ray_sweep``), or from the groups of trials trained as one program
-each (the vmap backend: ``qlearn.experiment.sweep_vmap``). The spec, its expansion and
-the results table are ``qlearn.experiment.sweep``'s."""
+(``qlearn.distributed.ray_sweep``), from the groups of trials trained as one program
+each (the vmap backend: ``qlearn.experiment.sweep_vmap``), or as an Optuna search asks
+for them (``qlearn.experiment.sweep_optuna``); then the table and figures. The spec and
+its expansion are ``qlearn.experiment.sweep``'s."""
 
 from __future__ import annotations
 
@@ -117,7 +118,7 @@ def run_sweep(spec, out: str | Path, *, backend: str | None = None,
               num_gpus_per_trial: float | None = None, max_retries: int | None = None,
               progress: bool = False, tensorboard: bool = True,
               announce: Callable[[str], None] | None = None, _crash_once=()) -> SweepResult:
-    """A grid or random search over config values x seeds, in one folder.
+    """A grid, random or Optuna search over config values x seeds, in one folder.
 
     Each trial is one configuration with all its seeds vmapped in one program, in its own
     run folder ``out/runs/<NNN-name>/``; ``out`` gets sweep.json, table.csv, table.md,
@@ -166,17 +167,10 @@ def run_sweep(spec, out: str | Path, *, backend: str | None = None,
                 "must be a number >= 0")
     require(max_retries is None or (is_int(max_retries) and max_retries >= 0), "max_retries",
             max_retries, "must be an integer >= 0")
+    if spec.search == "optuna":
+        return _run_optuna(spec, out, backend, progress, tensorboard)
     trials = sweeps.expand(spec)
-    configs = {}
-    for trial in trials:
-        try:
-            configs[trial.label] = make_configs(config_class(spec.algo)(),
-                                                **sweeps.options(spec, trial))
-        except ConfigError as error:
-            section = "space" if error.field in trial.overrides else "base"
-            field = error.field if error.field in ("env", "num_seeds") else \
-                f"{section}.{error.field}"
-            raise sweeps.SpecError(spec.source, field, error.value, error.allowed) from None
+    configs = {trial.label: _trial_configs(spec, trial.overrides) for trial in trials}
     if backend == "vmap" and (problem := sweep_vmap.loop_problem(configs)):
         raise sweeps.SpecError(spec.source, "backend", "vmap", f"needs every trial on a "
                                f"JAX-native env (loop jax_native); trial {problem[0]!r} "
@@ -192,6 +186,75 @@ def run_sweep(spec, out: str | Path, *, backend: str | None = None,
         return _run_trials(spec, trials, configs, out, backend, ray_address,
                            num_cpus_per_trial, num_gpus_per_trial, max_retries, progress,
                            tensorboard, _crash_once, locks)
+
+
+def _trial_configs(spec, overrides: dict):
+    """(agent config, train config) of one trial; a bad value is a SpecError naming the
+    spec's field."""
+    try:
+        return make_configs(config_class(spec.algo)(),
+                            **sweeps.options(spec, sweeps.Trial(0, overrides, "", "")))
+    except ConfigError as error:
+        section = "space" if error.field in overrides else "base"
+        field = error.field if error.field in ("env", "num_seeds") else \
+            f"{section}.{error.field}"
+        raise sweeps.SpecError(spec.source, field, error.value, error.allowed) from None
+
+
+def _run_optuna(spec, out, backend, progress, tensorboard) -> SweepResult:
+    """``run_sweep`` of an Optuna search (``qlearn.experiment.sweep_optuna``): its trials
+    one after another in this process, each in its run folder as a local trial."""
+    from qlearn.experiment import sweep_optuna
+
+    if backend != "local":
+        raise sweeps.SpecError(spec.source, "backend", backend, "search: optuna runs its "
+                               "trials one after another in this process (backend local)")
+    sweep_optuna.require_optuna()
+    _, first_train = _trial_configs(spec, sweep_optuna.first_values(spec))
+    out = check_output_path(out)
+    total = spec.num_trials * first_train.total_steps
+    bar = ProgressBar(total, value_label="last eval") if progress else None
+    steps: dict[str, int] = {}
+
+    def train_one(item, agent_config, train_config, report):
+        run_dir = out / "runs" / item.folder
+        if not unfinished(run_dir):  # ended before the study was told
+            return TrainResult(agent_config, train_config, read_metrics(run_dir), None, None)
+        found = newest_intact(reversed(checkpoint_files(run_dir)), _intact_bytes)
+        folder = _TrialFolder(run_dir, agent_config, train_config, tensorboard, locks)
+        rows: list[dict] = []
+
+        def on_event(event):
+            folder.apply(event)
+            if event[0] in ("start", "rows"):
+                rows.extend(event[1])
+                steps[item.label] = folder.step
+                if bar is not None and rows:
+                    bar.update(min(sum(steps.values()), total),
+                               sweep_optuna.so_far(rows, "final_return"))
+            if event[0] == "rows":
+                report(rows)
+
+        try:
+            result = run_trial(agent_config, train_config, found[1] if found else None,
+                               on_event)
+        except TrainingDiverged as error:
+            return str(error)
+        finally:
+            folder.close()
+        folder.finish(result)
+        return result
+
+    with hold_run_folder(out), contextlib.ExitStack() as locks, \
+            bar or contextlib.nullcontext():
+        sweeps.check_folder(out, spec, [])
+        write_atomic(out / "sweep.json", json.dumps(sweeps.record(spec, []), indent=2).encode())
+        trials, runs, failed, pruned = sweep_optuna.run(
+            spec, out, lambda overrides: _trial_configs(spec, overrides), train_one,
+            first_train.total_steps)
+        table = write_results(out, spec, trials, runs, frozenset(pruned))[0] \
+            if runs else []
+    return SweepResult(table, runs, failed, out, {})
 
 
 def _intact_bytes(path: Path) -> bytes:
@@ -258,7 +321,7 @@ def _run_trials(spec, trials, configs, out, backend, ray_address, num_cpus_per_t
     finally:
         for folder in folders.values():
             folder.close()
-    table = sweeps.write_results(out, spec, trials, runs)[0] if runs else []
+    table = write_results(out, spec, trials, runs)[0] if runs else []
     return SweepResult(table, runs, failed, out, starts)
 
 
@@ -295,5 +358,33 @@ def _run_vmap(spec, trials, configs, out, progress, tensorboard, announce,
     sweep_vmap.run_groups(groups, configs, out, progress, tensorboard,
                           lambda label, step: starts.setdefault(label, []).append(step),
                           on_done)
-    table = sweeps.write_results(out, spec, trials, runs)[0] if runs else []
+    table = write_results(out, spec, trials, runs)[0] if runs else []
     return SweepResult(table, runs, failed, out, starts)
+
+
+def write_results(out: Path, spec, trials: list, runs: dict[str, list[dict]],
+                  pruned: frozenset = frozenset()) -> tuple[list[dict], str]:
+    """Write table.csv, table.md and the figures for the finished trials.
+
+    ``runs``: trial label -> its metrics rows (trials missing from it are left out);
+    ``pruned``: labels of trials an Optuna pruner stopped, marked "(pruned)" in the table.
+    Returns (the table, its Markdown text).
+    """
+    from qlearn.experiment.compare import figure_return_and_q, summarise, write_table
+    from qlearn.experiment.plots import learning_curves
+
+    out = Path(out)
+    done = [t for t in trials if t.label in runs]
+    ordered = {t.label: runs[t.label] for t in done}
+    table = summarise(ordered, summaries=("final_return", "auc_return"))
+    for entry, trial in zip(table, done):
+        if trial.label in pruned:
+            entry["configuration"] += " (pruned)"
+        entry.update({"folder": f"runs/{trial.folder}"})
+        entry.update({name: sweeps.value_text(v) for name, v in trial.overrides.items()})
+    text = write_table(table, out, summaries=("final_return", "auc_return"))
+    learning_curves(ordered, out / "learning_curves.png",
+                    title=f"{spec.name + ': ' if spec.name else ''}sweep on {spec.env}")
+    figure_return_and_q(ordered, out / "return_and_q.png",
+                        legend_title=f"trials on {spec.env}")
+    return table, text

@@ -1,0 +1,179 @@
+"""An Optuna search (``search: optuna`` in a sweep spec): Optuna's seeded TPE sampler
+asks for one configuration at a time from the spec's lists (categorical) and ranges
+(``{low, high, log}``), each trial trains in its own run folder as a sweep trial does,
+and a pruner (median by default, or hyperband, or none) is told the objective after
+every periodic greedy evaluation; a pruned trial ends cleanly at that evaluation
+(``qlearn.StopTraining``), with its final files, and is marked in the table.
+
+The study lives in ``OUT/study.db`` (SQLite): running the same search into the same
+folder again continues it: a trial that was interrupted resumes from its newest
+checkpoint under its own trial number, and new trials are asked for until
+``num_trials`` have ended. Optuna is an optional extra: ``pip install 'qlearn[optuna]'``.
+
+The objective is the IQM over seeds of the final greedy return, or of the area under
+the curve (``objective: auc_return``); the pruner sees the mean over seeds of the same
+quantity so far.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from qlearn.errors import ConfigError, StopTraining
+
+STUDY = "study.db"
+
+
+def require_optuna():
+    """The optuna module, or a one-line ConfigError naming the extra."""
+    try:
+        import optuna
+    except ImportError:
+        raise ConfigError("search", "optuna", "needs Optuna: pip install 'qlearn[optuna]'") \
+            from None
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    return optuna
+
+
+def first_values(spec) -> dict:
+    """One value of every searched field (a list's first, a range's low): the trial
+    that the spec is validated with before anything is asked or trained."""
+    return {name: values[0] if isinstance(values, list) else
+            (int(values["low"]) if values["integer"] else values["low"])
+            for name, values in spec.space.items()}
+
+
+def _suggest(trial, spec) -> dict:
+    values = {}
+    for name, space in spec.space.items():
+        if isinstance(space, list):
+            # Optuna's categorical choices must be plain scalars: a tuple (layer sizes)
+            # is chosen by its index
+            index = trial.suggest_categorical(name, list(range(len(space)))) \
+                if any(isinstance(v, tuple) for v in space) else None
+            values[name] = space[index] if index is not None else \
+                trial.suggest_categorical(name, space)
+        elif space["integer"]:
+            values[name] = trial.suggest_int(name, int(space["low"]), int(space["high"]),
+                                             log=space["log"])
+        else:
+            values[name] = trial.suggest_float(name, space["low"], space["high"],
+                                               log=space["log"])
+    return values
+
+
+def _values(frozen, spec) -> dict:
+    """The configuration of a trial already in the study."""
+    values = {}
+    for name, space in spec.space.items():
+        value = frozen.params[name]
+        if isinstance(space, list) and any(isinstance(v, tuple) for v in space):
+            value = space[value]
+        values[name] = value
+    return values
+
+
+def _pruner(optuna, spec, total_steps: int):
+    name = spec.optuna["pruner"]
+    if name == "median":
+        return optuna.pruners.MedianPruner(n_startup_trials=2, n_warmup_steps=0)
+    if name == "hyperband":
+        return optuna.pruners.HyperbandPruner(min_resource=1, max_resource=total_steps)
+    return optuna.pruners.NopPruner()
+
+
+def so_far(rows: list[dict], objective: str) -> float:
+    """What the pruner is told: the mean over seeds of the last evaluation's return
+    (final_return) or of the mean of all evaluations so far (auc_return)."""
+    steps = sorted({r["step"] for r in rows})
+    means = [np.nanmean([r["eval_return_mean"] for r in rows if r["step"] == s])
+             for s in steps]
+    return float(means[-1] if objective == "final_return" else np.mean(means))
+
+
+def run(spec, out: Path, configs_of, train_one, total_steps: int) -> tuple:
+    """Ask, train and tell until ``spec.num_trials`` trials have ended.
+
+    Args:
+      spec: the validated spec (``search: optuna``).
+      out: the sweep folder (held by the caller).
+      configs_of: overrides -> (agent config, train config), a SpecError if bad.
+      train_one: (trial, agent config, train config, report) -> TrainResult, or a string
+        (why it failed); ``report(rows)`` is called after every evaluation and raises
+        StopTraining when the pruner says so.
+      total_steps: env steps of a trial (the hyperband pruner's largest resource).
+    Returns:
+      (trials, runs, failed, pruned): the ended trials in order, label -> metrics rows,
+      label -> why it failed, the pruned trials' labels.
+    """
+    from qlearn.experiment import sweep as sweeps
+    from qlearn.experiment.compare import summarise
+
+    optuna = require_optuna()
+    study = optuna.create_study(
+        study_name="qlearn-sweep", storage=f"sqlite:///{Path(out) / STUDY}",
+        load_if_exists=True, direction=spec.optuna["direction"],
+        sampler=optuna.samplers.TPESampler(seed=spec.seed),
+        pruner=_pruner(optuna, spec, total_steps))
+    objective = spec.optuna["objective"]
+    state = optuna.trial.TrialState
+    seen: set = set()
+    trials, runs, failed, pruned = [], {}, {}, set()
+    while True:
+        # an interrupted run's trial first (its folder resumes from its checkpoint)
+        stale = [t for t in study.trials if t.state == state.RUNNING]
+        ended = [t for t in study.trials if t.state.is_finished()]
+        if stale:
+            trial = optuna.trial.Trial(study, stale[0]._trial_id)
+            overrides = _values(stale[0], spec)
+        elif len(ended) >= spec.num_trials:
+            break
+        else:
+            trial = study.ask()
+            overrides = _suggest(trial, spec)
+        item = sweeps.make_trial(trial.number, overrides, seen)
+        agent_config, train_config = configs_of(overrides)
+
+        def report(rows, trial=trial, item=item):
+            trial.report(so_far(rows, objective), int(rows[-1]["step"]))
+            if trial.should_prune():
+                pruned.add(item.label)
+                raise StopTraining(f"pruned by Optuna at step {int(rows[-1]['step'])}")
+
+        outcome = train_one(item, agent_config, train_config, report)
+        if isinstance(outcome, str):
+            failed[item.label] = outcome
+            study.tell(trial, state=state.FAIL)
+            continue
+        runs[item.label] = outcome.metrics
+        if item.label in pruned:
+            study.tell(trial, state=state.PRUNED)
+        else:
+            entry = summarise({item.label: outcome.metrics}, summaries=(objective,))[0]
+            study.tell(trial, float(entry[f"{objective}_iqm"]))
+        trials.append(item)
+    _previous(study, spec, out, trials, runs, pruned, seen)
+    return trials, runs, failed, pruned
+
+
+def _previous(study, spec, out, trials, runs, pruned, seen) -> None:
+    """The trials an earlier call ended (read from their folders), in trial order."""
+    from qlearn.experiment import sweep as sweeps
+    from qlearn.experiment.run_folder import read_metrics
+    from qlearn.experiment.results import unfinished
+
+    done = {t.index for t in trials}
+    for frozen in study.trials:
+        if frozen.number in done or frozen.state.name not in ("COMPLETE", "PRUNED"):
+            continue
+        item = sweeps.make_trial(frozen.number, _values(frozen, spec), seen)
+        run_dir = Path(out) / "runs" / item.folder
+        if unfinished(run_dir):
+            continue
+        runs[item.label] = read_metrics(run_dir)
+        if frozen.state.name == "PRUNED":
+            pruned.add(item.label)
+        trials.append(item)
+    trials.sort(key=lambda t: t.index)
