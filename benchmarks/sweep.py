@@ -8,8 +8,13 @@ again into a new folder on the cache it filled. Prints one JSON line per run (wa
 seconds from process start to exit, trials per minute) and the ratio per-trial / vmap,
 and checks that both gave the same table.
 
+``--optuna`` then searches the same 16 configurations (as categorical choices) with
+Optuna's TPE and median pruning, 16 trials, and prints the env steps it trained until a
+trial's final return reached the grid's best (the grid trains 16 x steps).
+
     python benchmarks/sweep.py                 # cold caches, then warm
     python benchmarks/sweep.py --steps 5000    # a quicker look
+    python benchmarks/sweep.py --no-warm --optuna
 
 Wall-clock on whatever machine runs this; on a shared machine say so with the figures.
 """
@@ -36,6 +41,31 @@ def spec(steps: int, seeds: int) -> dict:
             "space": {"learning_rate": LEARNING_RATES, "tau": TAUS}}
 
 
+def finals(out: Path, pruned: bool = False) -> dict[str, float]:
+    """Trial folder -> IQM final return, from a sweep's table.csv (``pruned``: only the
+    trials the pruner stopped)."""
+    import csv
+
+    with open(out / "table.csv") as f:
+        return {row["folder"].split("/")[-1]: float(row["final_return_iqm"])
+                for row in csv.DictReader(f)
+                if not pruned or row["configuration"].endswith("(pruned)")}
+
+
+def optuna_steps_to(best: float, out: Path) -> dict:
+    """Env steps the search trained, in trial order, until a final return >= ``best``."""
+    from qlearn.experiment.run_folder import read_metrics
+
+    spent, reached = 0, None
+    found = finals(out)
+    for folder in sorted(found):  # NNN-...: Optuna's trial number first
+        spent += int(max(r["step"] for r in read_metrics(out / "runs" / folder)))
+        if reached is None and found[folder] >= best:
+            reached = spent
+    return {"steps_to_grid_best": reached, "steps_total": spent,
+            "pruned": len(finals(out, pruned=True))}
+
+
 def run(backend: str, spec_path: Path, out: Path, cache: Path) -> dict:
     """One ``qlearn sweep`` in a fresh interpreter; its wall seconds and trials/min."""
     env = {**os.environ, "QLEARN_CACHE_DIR": str(cache)}
@@ -58,6 +88,8 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=2)
     parser.add_argument("--no-warm", dest="warm", action="store_false",
                         help="skip the second, warm-cache run of each backend")
+    parser.add_argument("--optuna", action="store_true",
+                        help="also the Optuna search (TPE, median pruning) of the same grid")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as folder:
         folder = Path(folder)
@@ -77,6 +109,17 @@ def main() -> None:
             print(json.dumps({"cache": phase, "ratio_local_over_vmap":
                               round(local["wall_s"] / vmap["wall_s"], 2),
                               "same_table": same}), flush=True)
+        if args.optuna:
+            searched = {**spec(args.steps, args.seeds), "search": "optuna", "num_trials": 16,
+                        "pruner": "median"}
+            optuna_path = folder / "optuna.json"
+            optuna_path.write_text(json.dumps(searched))
+            record = run("local", optuna_path, folder / "optuna", folder / "cache-local")
+            grid = finals(folder / "local-cold")
+            record.update(search="optuna", grid_best=max(grid.values()),
+                          grid_steps=len(grid) * args.steps,
+                          **optuna_steps_to(max(grid.values()), folder / "optuna"))
+            print(json.dumps(record), flush=True)
 
 
 if __name__ == "__main__":
