@@ -62,7 +62,7 @@ def optuna_steps_to(best: float, out: Path) -> dict:
         spent += int(max(r["step"] for r in read_metrics(out / "runs" / folder)))
         if reached is None and found[folder] >= best:
             reached = spent
-    return {"steps_to_grid_best": reached, "steps_total": spent,
+    return {"best": max(found.values()), "steps_to_grid_best": reached, "steps_total": spent,
             "pruned": len(finals(out, pruned=True))}
 
 
