@@ -3,7 +3,6 @@ the same per-seed results as the local one (a killed worker included), resuming 
 and the one-line error when Ray is not installed."""
 
 import json
-import math
 import shutil
 import socket
 import sys
@@ -14,7 +13,8 @@ import pytest
 from qlearn import api
 from qlearn.cli import main
 from qlearn.experiment import sweep as sweeps
-from qlearn.experiment.run_folder import METRIC_COLUMNS, read_metrics
+from qlearn.experiment.run_folder import read_metrics
+from same_metrics import per_seed, same_rows
 
 # Short CartPole runs: 3 evaluations and 3 checkpoints per trial, 2 vmapped seeds.
 BASE = dict(total_steps=3000, eval_period=1000, checkpoint_period=1000, num_eval_episodes=2,
@@ -185,17 +185,6 @@ def test_unreachable_ray_address_is_one_line_and_writes_nothing(tmp_path, capsys
     assert "--ray-address='auto': needs --backend ray" in capsys.readouterr().err
 
 
-def _per_seed(rows):
-    """The metrics of every evaluation of every seed, wall-clock time left out."""
-    return sorted(tuple(float(r[c]) for c in METRIC_COLUMNS if c != "wall_s") for r in rows)
-
-
-def _same_rows(a, b):
-    assert len(a) == len(b) and len(a) > 0
-    for x, y in zip(_per_seed(a), _per_seed(b)):
-        assert all((math.isnan(p) and math.isnan(q)) or p == q for p, q in zip(x, y)), (x, y)
-
-
 @pytest.fixture(scope="module")
 def local_sweep(tmp_path_factory):
     out = tmp_path_factory.mktemp("local") / "sweep"
@@ -235,8 +224,8 @@ def test_local_sweep_writes_the_table_figures_and_run_folders(local_sweep):
         assert (folder / "checkpoints" / "final.msgpack").exists()
     # the seeds of a trial differ, and so do trials
     rows = local_sweep.runs["learning_rate=0.01, gamma=0.99"]
-    assert _per_seed([r for r in rows if r["seed"] == 0]) != \
-        _per_seed([dict(r, seed=0) for r in rows if r["seed"] == 1])
+    assert per_seed([r for r in rows if r["seed"] == 0]) != \
+        per_seed([dict(r, seed=0) for r in rows if r["seed"] == 1])
 
 
 @pytest.mark.slow
@@ -246,10 +235,10 @@ def test_ray_sweep_gives_the_same_per_seed_results_as_local(local_sweep, ray_ins
     result = api.sweep(SPEC, tmp_path / "sweep", backend="ray", tensorboard=False)
     assert not result.failed and set(result.runs) == set(local_sweep.runs)
     for label, rows in local_sweep.runs.items():
-        _same_rows(rows, result.runs[label])
+        same_rows(rows, result.runs[label])
         # the driver wrote the folders: metrics and final parameters bit for bit
         folder = next(e["folder"] for e in result.table if e["configuration"] == label)
-        _same_rows(read_metrics(local_sweep.out / folder), read_metrics(result.out / folder))
+        same_rows(read_metrics(local_sweep.out / folder), read_metrics(result.out / folder))
         for name in ("final.msgpack", "best.msgpack"):
             assert (local_sweep.out / folder / "checkpoints" / name).read_bytes() == \
                 (result.out / folder / "checkpoints" / name).read_bytes()
@@ -270,7 +259,7 @@ def test_killed_ray_worker_is_retried_from_its_last_checkpoint(local_sweep, ray_
     # of the first evaluation, not from the start
     first_step = int(local_sweep.runs[trial.label][0]["step"])
     assert result.starts == {trial.label: [0, first_step]}
-    _same_rows(local_sweep.runs[trial.label], result.runs[trial.label])
+    same_rows(local_sweep.runs[trial.label], result.runs[trial.label])
     assert (local_sweep.out / "runs" / trial.folder / "checkpoints" / "final.msgpack"
             ).read_bytes() == (result.out / "runs" / trial.folder / "checkpoints" /
                                "final.msgpack").read_bytes()
@@ -285,7 +274,7 @@ def test_cli_sweep_prints_the_table_and_exits_0(local_sweep, tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "| learning_rate=0.01, gamma=0.99 | 2 |" in printed
     assert "1 of 1 trials done" in printed
-    _same_rows(local_sweep.runs["learning_rate=0.01, gamma=0.99"],
+    same_rows(local_sweep.runs["learning_rate=0.01, gamma=0.99"],
                read_metrics(out / "runs" / "000-learning_rate=0.01-gamma=0.99"))
 
 
@@ -311,5 +300,5 @@ def test_rerun_skips_finished_trials_and_resumes_interrupted_ones(local_sweep, t
     assert result.starts == {trials[1].label: [first_step], trials[2].label: [0]}
     assert (finished / "metrics.csv").stat().st_mtime_ns == before
     for label, rows in local_sweep.runs.items():
-        _same_rows(rows, result.runs[label])
+        same_rows(rows, result.runs[label])
     assert (out / "table.csv").read_text() == (local_sweep.out / "table.csv").read_text()

@@ -5,7 +5,6 @@ exactly, trials are grouped by their static fields and split to fit in memory, a
 specs are one-line errors before anything compiles."""
 
 import json
-import math
 import os
 import shutil
 import signal
@@ -17,8 +16,8 @@ from qlearn.cli import main
 from qlearn.errors import ConfigError, ResourceError, TrainingInterrupted
 from qlearn.experiment import driver, sweep as sweeps, sweep_vmap
 from qlearn.experiment.configs import make_configs
-from qlearn.experiment.run_folder import METRIC_COLUMNS
 from qlearn.agents.registry import config_class
+from same_metrics import per_seed, same_rows
 
 # Short CartPole runs: 2 evaluations and 2 checkpoints per trial, 2 vmapped seeds.
 BASE = dict(total_steps=2000, eval_period=1000, checkpoint_period=1000, num_eval_episodes=2,
@@ -29,19 +28,6 @@ SPEC = {"env": "CartPole-v1", "seeds": 2, "base": BASE, "backend": "vmap",
 # the same trial beside another learning rate, and in the other place of the program (a
 # float read from the first trial's config instead of the traced values would show)
 OTHER = {**SPEC, "space": {"learning_rate": [1e-4, 1e-2]}}
-
-
-def _per_seed(rows):
-    """The metrics of every evaluation of every seed, wall-clock time left out."""
-    return [tuple(float(r[c]) for c in METRIC_COLUMNS if c != "wall_s")
-            for r in sorted(rows, key=lambda r: (r["step"], r["seed"]))]
-
-
-def _same_rows(a, b):
-    """Bit-for-bit equal metrics (NaN where the other has NaN)."""
-    assert len(a) == len(b) and len(a) > 0
-    for x, y in zip(_per_seed(a), _per_seed(b)):
-        assert all((math.isnan(p) and math.isnan(q)) or p == q for p, q in zip(x, y)), (x, y)
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +48,7 @@ def test_a_trials_course_does_not_depend_on_the_other_trials_values(vmap_sweep, 
     # floating-point operations.
     other = api.sweep(OTHER, tmp_path / "sweep", tensorboard=False)
     label = "learning_rate=0.01"
-    _same_rows(vmap_sweep.runs[label], other.runs[label])
+    same_rows(vmap_sweep.runs[label], other.runs[label])
     mine = sweeps.expand(sweeps.parse_spec(SPEC))[0].folder
     theirs = sweeps.expand(sweeps.parse_spec(OTHER))[1].folder
     assert mine != theirs  # a trial's folder is named by its place in its own sweep
@@ -70,12 +56,12 @@ def test_a_trials_course_does_not_depend_on_the_other_trials_values(vmap_sweep, 
         assert (vmap_sweep.out / "runs" / mine / "checkpoints" / name).read_bytes() == \
             (other.out / "runs" / theirs / "checkpoints" / name).read_bytes()
     # and the trials do differ (their learning rates are used)
-    assert _per_seed(vmap_sweep.runs["learning_rate=0.003"]) != \
-        _per_seed(other.runs["learning_rate=0.0001"])
+    assert per_seed(vmap_sweep.runs["learning_rate=0.003"]) != \
+        per_seed(other.runs["learning_rate=0.0001"])
     # the seeds of a trial differ too
     rows = vmap_sweep.runs[label]
-    assert _per_seed([r for r in rows if r["seed"] == 0]) != \
-        _per_seed([dict(r, seed=0) for r in rows if r["seed"] == 1])
+    assert per_seed([r for r in rows if r["seed"] == 0]) != \
+        per_seed([dict(r, seed=0) for r in rows if r["seed"] == 1])
 
 
 @pytest.mark.edge
@@ -98,7 +84,7 @@ def test_trial_folders_are_run_folders_and_the_table_is_written(vmap_sweep, caps
         assert main(["evaluate", str(folder), "--episodes", "1"]) == 0
         # a finished run: resume has nothing to train and keeps its metrics
         resumed = api.resume(folder)
-        _same_rows(result.metrics, resumed.metrics)
+        same_rows(result.metrics, resumed.metrics)
     capsys.readouterr()
 
 
@@ -127,7 +113,7 @@ def test_interrupted_vmap_sweep_resumes_exactly(vmap_sweep, tmp_path, monkeypatc
     assert result.starts == {label: [first_step] for label in vmap_sweep.runs}
     for entry in vmap_sweep.table:
         label = entry["configuration"]
-        _same_rows(vmap_sweep.runs[label], result.runs[label])
+        same_rows(vmap_sweep.runs[label], result.runs[label])
         for name in ("final.msgpack", "best.msgpack"):
             assert (vmap_sweep.out / entry["folder"] / "checkpoints" / name).read_bytes() \
                 == (out / entry["folder"] / "checkpoints" / name).read_bytes()
@@ -179,7 +165,7 @@ def test_rerun_groups_new_trials_and_resumes_a_trial_with_its_own_checkpoint(vma
     assert result.starts == {first.label: [0], second.label: [final_step]}
     assert lines == ["vmap backend: 1 trial(s) x 2 seed(s) in 1 compiled program(s) "
                      "(trials per program: 1); 1 resumed from their own checkpoints one by one"]
-    _same_rows(vmap_sweep.runs[second.label], result.runs[second.label])
+    same_rows(vmap_sweep.runs[second.label], result.runs[second.label])
     assert len(result.runs[first.label]) == 2 * 2 and not result.failed
 
 

@@ -160,18 +160,12 @@ def import_module_of(env_id: str) -> str:
     """The Gymnasium id of ``env_id`` in ``module:Id`` form (as ``gym.make`` reads it),
     after importing ``module`` (which registers the id); other ids unchanged. A module
     that cannot be imported is a one-line ConfigError naming it."""
-    import importlib
-
     if not isinstance(env_id, str):  # refused by the id check that follows
         return env_id
     module, sep, name = env_id.partition(":")
     if not sep or "/" in module:
         return env_id
-    try:
-        importlib.import_module(module)
-    except ImportError as error:
-        raise ConfigError("env", env_id, f"its module {module!r} cannot be imported "
-                          f"({error})") from None
+    sources.import_module(env_id, module)
     return name
 
 

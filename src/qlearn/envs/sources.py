@@ -52,11 +52,7 @@ def attribute(env_id) -> object | None:
     module, sep, name = env_id.partition(":")
     if not sep or "/" in module or not name:
         return None
-    try:
-        loaded = importlib.import_module(module)
-    except ImportError as error:
-        raise ConfigError("env", env_id, f"its module {module!r} cannot be imported "
-                          f"({error})") from None
+    loaded = import_module(env_id, module)
     import gymnasium as gym
 
     if name in gym.registry:
@@ -65,6 +61,15 @@ def attribute(env_id) -> object | None:
         return functools.reduce(getattr, name.split("."), loaded)
     except AttributeError:
         return None
+
+
+def import_module(env_id: str, module: str):
+    """The module of a ``module:...`` env id, imported; one line naming it if it cannot be."""
+    try:
+        return importlib.import_module(module)
+    except ImportError as error:
+        raise ConfigError("env", env_id, f"its module {module!r} cannot be imported "
+                          f"({error})") from None
 
 
 def is_gymnax(obj) -> bool:
