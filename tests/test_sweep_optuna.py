@@ -82,6 +82,11 @@ def test_a_pruned_search_continues_from_its_study(tmp_path, monkeypatch):
                                  storage=f"sqlite:///{out}/study.db").trials) == 4
     assert [e["configuration"] for e in again.table] == \
         [e["configuration"] for e in result.table]
+    # a larger num_trials goes on with the same study
+    more = sweep_run.run_sweep({**SPEC, "num_trials": 5}, out)
+    assert len(optuna.load_study(study_name="qlearn-sweep",
+                                 storage=f"sqlite:///{out}/study.db").trials) == 5
+    assert len(more.table) + len(more.failed) == 5
 
 
 def test_the_pruner_is_told_the_objective_so_far():

@@ -408,8 +408,10 @@ def _results_part(data: dict) -> dict:
     spec = data.get("spec") if isinstance(data, dict) else None
     if not isinstance(spec, dict):
         return {}
-    return {"spec": {k: v for k, v in spec.items() if k not in _SCHEDULING},
-            "trials": data.get("trials")}
+    kept = {k: v for k, v in spec.items() if k not in _SCHEDULING}
+    if kept.get("search") == "optuna":  # a search may go on to more trials
+        kept.pop("num_trials", None)
+    return {"spec": kept, "trials": data.get("trials")}
 
 
 def check_folder(out: Path, spec: Spec, trials: list[Trial]) -> bool:

@@ -120,11 +120,18 @@ def run(spec, out: Path, configs_of, train_one, total_steps: int) -> tuple:
     objective = spec.optuna["objective"]
     state = optuna.trial.TrialState
     seen: set = set()
+    # every trial's label and folder, made in trial order (as a grid's are): a label
+    # made unique by its number stays the same in every later call
+    items = {t.number: sweeps.make_trial(t.number, _values(t, spec), seen)
+             for t in study.trials if set(spec.space) <= set(t.params)}
     trials, runs, failed, pruned = [], {}, {}, set()
     while True:
         # an interrupted run's trial first (its folder resumes from its checkpoint)
         stale = [t for t in study.trials if t.state == state.RUNNING]
         ended = [t for t in study.trials if t.state.is_finished()]
+        if stale and stale[0].number not in items:  # stopped before its values were drawn
+            study.tell(stale[0].number, state=state.FAIL)
+            continue
         if stale:
             trial = optuna.trial.Trial(study, stale[0]._trial_id)
             overrides = _values(stale[0], spec)
@@ -133,7 +140,8 @@ def run(spec, out: Path, configs_of, train_one, total_steps: int) -> tuple:
         else:
             trial = study.ask()
             overrides = _suggest(trial, spec)
-        item = sweeps.make_trial(trial.number, overrides, seen)
+            items[trial.number] = sweeps.make_trial(trial.number, overrides, seen)
+        item = items[trial.number]
         agent_config, train_config = configs_of(overrides)
 
         def report(rows, trial=trial, item=item):
@@ -154,13 +162,12 @@ def run(spec, out: Path, configs_of, train_one, total_steps: int) -> tuple:
             entry = summarise({item.label: outcome.metrics}, summaries=(objective,))[0]
             study.tell(trial, float(entry[f"{objective}_iqm"]))
         trials.append(item)
-    _previous(study, spec, out, trials, runs, pruned, seen)
+    _previous(study, out, items, trials, runs, pruned)
     return trials, runs, failed, pruned
 
 
-def _previous(study, spec, out, trials, runs, pruned, seen) -> None:
+def _previous(study, out, items, trials, runs, pruned) -> None:
     """The trials an earlier call ended (read from their folders), in trial order."""
-    from qlearn.experiment import sweep as sweeps
     from qlearn.experiment.run_folder import read_metrics
     from qlearn.experiment.results import unfinished
 
@@ -168,7 +175,7 @@ def _previous(study, spec, out, trials, runs, pruned, seen) -> None:
     for frozen in study.trials:
         if frozen.number in done or frozen.state.name not in ("COMPLETE", "PRUNED"):
             continue
-        item = sweeps.make_trial(frozen.number, _values(frozen, spec), seen)
+        item = items[frozen.number]
         run_dir = Path(out) / "runs" / item.folder
         if unfinished(run_dir):
             continue

@@ -245,13 +245,13 @@ def _run_optuna(spec, out, backend, progress, tensorboard) -> SweepResult:
         folder.finish(result)
         return result
 
-    with hold_run_folder(out), contextlib.ExitStack() as locks, \
-            bar or contextlib.nullcontext():
+    with hold_run_folder(out), contextlib.ExitStack() as locks:
         sweeps.check_folder(out, spec, [])
         write_atomic(out / "sweep.json", json.dumps(sweeps.record(spec, []), indent=2).encode())
-        trials, runs, failed, pruned = sweep_optuna.run(
-            spec, out, lambda overrides: _trial_configs(spec, overrides), train_one,
-            first_train.total_steps)
+        with bar or contextlib.nullcontext():
+            trials, runs, failed, pruned = sweep_optuna.run(
+                spec, out, lambda overrides: _trial_configs(spec, overrides), train_one,
+                first_train.total_steps)
         table = write_results(out, spec, trials, runs, frozenset(pruned))[0] \
             if runs else []
     return SweepResult(table, runs, failed, out, {})
