@@ -14,7 +14,7 @@ from qlearn import api
 from qlearn.cli import main
 from qlearn.experiment import sweep as sweeps
 from qlearn.experiment.run_folder import read_metrics
-from same_metrics import per_seed, same_rows
+from sweep_checks import per_seed, refuses_in_one_line, same_rows
 
 # Short CartPole runs: 3 evaluations and 3 checkpoints per trial, 2 vmapped seeds.
 BASE = dict(total_steps=3000, eval_period=1000, checkpoint_period=1000, num_eval_episodes=2,
@@ -122,15 +122,7 @@ BAD_SPECS = [
 @pytest.mark.parametrize("data,message", BAD_SPECS, ids=[m[:40] for _, m in BAD_SPECS])
 @pytest.mark.edge
 def test_bad_spec_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys, data, message):
-    path = tmp_path / "spec.json"
-    path.write_text(json.dumps(data))
-    out = tmp_path / "sweep"
-    assert main(["sweep", str(path), "--out", str(out), "--no-progress"]) == 2
-    lines = capsys.readouterr().err.strip().splitlines()
-    assert len(lines) == 1, lines
-    assert lines[0].startswith(f"qlearn: error: {path}: ")
-    assert message in lines[0]
-    assert not out.exists()
+    refuses_in_one_line(tmp_path, capsys, data, message)
 
 
 @pytest.mark.edge

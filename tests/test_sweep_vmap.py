@@ -17,7 +17,7 @@ from qlearn.errors import ConfigError, ResourceError, TrainingInterrupted
 from qlearn.experiment import driver, sweep as sweeps, sweep_vmap
 from qlearn.experiment.configs import make_configs
 from qlearn.agents.registry import config_class
-from same_metrics import per_seed, same_rows
+from sweep_checks import per_seed, refuses_in_one_line, same_rows
 
 # Short CartPole runs: 2 evaluations and 2 checkpoints per trial, 2 vmapped seeds.
 BASE = dict(total_steps=2000, eval_period=1000, checkpoint_period=1000, num_eval_episodes=2,
@@ -212,14 +212,7 @@ BAD = [
 @pytest.mark.parametrize("data,message", BAD, ids=["unknown", "host loop"])
 @pytest.mark.edge
 def test_bad_vmap_spec_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys, data, message):
-    path = tmp_path / "spec.json"
-    path.write_text(json.dumps(data))
-    out = tmp_path / "sweep"
-    assert main(["sweep", str(path), "--out", str(out), "--no-progress"]) == 2
-    lines = capsys.readouterr().err.strip().splitlines()
-    assert len(lines) == 1, lines
-    assert lines[0].startswith(f"qlearn: error: {path}: ") and message in lines[0], lines
-    assert not out.exists()
+    refuses_in_one_line(tmp_path, capsys, data, message)
 
 
 @pytest.mark.edge
