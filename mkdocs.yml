@@ -106,6 +106,7 @@ nav:
       - Presets and flags: howto/presets-and-flags.md
       - Sweeps, local and Ray: howto/sweeps.md
       - Resume: howto/resume.md
+      - Track runs: howto/track.md
       - Read a run folder: howto/run-folder.md
       - Evaluate and video: howto/evaluate-and-video.md
       - Choose an algorithm: howto/choose-algorithm.md

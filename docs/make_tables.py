@@ -1,7 +1,8 @@
 """Writes the documentation's tables that are generated from the code: the algorithms
 (``qlearn.agents.algorithms.markdown``), the refused option combinations
-(``qlearn.agents.refusals.markdown``) and the metrics.csv columns
-(``qlearn.experiment.run_folder.METRIC_COLUMNS``), each between its markers in a page.
+(``qlearn.agents.refusals.markdown``) and the columns of metrics.csv and training.csv
+(``qlearn.experiment.run_folder.METRIC_COLUMNS``, ``qlearn.experiment.trackers
+.TRAINING_COLUMNS``), each between its markers in a page.
 
     python docs/make_tables.py          # rewrite the pages
     python docs/make_tables.py --check  # exit 1 if a page is out of date (tests do this)
@@ -20,12 +21,13 @@ def tables() -> dict[str, tuple[Path, str]]:
     """Marker name -> (page, its generated text)."""
     from qlearn.agents import algorithms, refusals
     from qlearn.experiment.run_folder import METRIC_COLUMNS
+    from qlearn.experiment.trackers import TRAINING_COLUMNS
 
-    columns = "".join(f"`{name}`{', ' if i < len(METRIC_COLUMNS) - 1 else ''}"
-                      for i, name in enumerate(METRIC_COLUMNS))
+    listed = lambda names: ", ".join(f"`{name}`" for name in names) + "\n"
     return {"algorithms": (DOCS / "howto" / "choose-algorithm.md", algorithms.markdown()),
             "refusals": (DOCS / "guide" / "options.md", refusals.markdown()),
-            "metrics": (DOCS / "howto" / "run-folder.md", columns + "\n")}
+            "metrics": (DOCS / "howto" / "run-folder.md", listed(METRIC_COLUMNS)),
+            "training": (DOCS / "howto" / "run-folder.md", listed(TRAINING_COLUMNS))}
 
 
 def render(text: str, name: str, table: str) -> str:

@@ -81,9 +81,10 @@ def test_update_is_the_same_with_and_without_jit():
     agent = DQN(DQNConfig(hidden_sizes=(8,)), num_actions=2)
     hp = hyperparams(agent.config)
     state = agent.init(jax.random.PRNGKey(1), jnp.zeros(2), hp)
-    eager_state, eager_loss = agent.update(state, hp, _batch())
-    jit_state, jit_loss = jax.jit(agent.update)(state, hp, _batch())
-    assert float(eager_loss) == pytest.approx(float(jit_loss), rel=1e-6)
+    eager_state, eager = agent.update(state, hp, _batch())
+    jit_state, jitted = jax.jit(agent.update)(state, hp, _batch())
+    for name in ("loss", "abs_td"):
+        assert float(eager[name]) == pytest.approx(float(jitted[name]), rel=1e-6)
     for a, b in zip(jax.tree_util.tree_leaves(eager_state), jax.tree_util.tree_leaves(jit_state)):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
 

@@ -485,8 +485,8 @@ def test_n_step_run_is_jit_parity_and_vmapped_seeds_differ():
         state = jax.tree_util.tree_map(lambda x: x[0], runner.agent)
         buffer = jax.tree_util.tree_map(lambda x: x[0], runner.buffer)
         window = trainer.agent.sample(buffer, jax.random.PRNGKey(5), train_config.num_envs)
-        eager_state, eager_loss = trainer.agent.update(state, hp, window)
-    jit_state, jit_loss = jax.jit(trainer.agent.update)(state, hp, window)
-    assert float(eager_loss) == pytest.approx(float(jit_loss), rel=1e-5)
+        eager_state, eager = trainer.agent.update(state, hp, window)
+    jit_state, jitted = jax.jit(trainer.agent.update)(state, hp, window)
+    assert float(eager["loss"]) == pytest.approx(float(jitted["loss"]), rel=1e-5)
     for a, b in zip(jax.tree_util.tree_leaves(eager_state), jax.tree_util.tree_leaves(jit_state)):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)

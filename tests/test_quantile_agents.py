@@ -107,8 +107,8 @@ def test_iqn_loss_uses_n_and_n_prime_fractions():
     loss_c, _ = agent.loss(state.params, state.target_params, hyperparams(config), window,
                            fraction_keys=tuple(jax.random.split(jax.random.PRNGKey(4), 3)))
     assert float(loss_a) == float(loss_b) and float(loss_a) != float(loss_c)
-    new, loss = agent.update(state, hyperparams(config), window)
-    assert np.isfinite(float(loss)) and not np.array_equal(new.noise_key, state.noise_key)
+    new, stats = agent.update(state, hyperparams(config), window)
+    assert np.isfinite(float(stats["loss"])) and not np.array_equal(new.noise_key, state.noise_key)
 
 
 @pytest.mark.edge

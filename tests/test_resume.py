@@ -174,7 +174,7 @@ def test_signal_writes_a_checkpoint_and_exits_with_its_code(tmp_path, sig, code)
     _, stderr = proc.communicate(timeout=120)
     assert proc.returncode == code, stderr
     assert f"resume with: qlearn train --resume {out}" in stderr
-    latest = driver.latest_checkpoint(out)
+    latest = checkpoint.latest_checkpoint(out)
     header = checkpoint.read_header(latest)
     steps = [r["step"] for r in read_metrics(out)]
     assert steps and max(steps) <= header["step"] and header["rows"]
@@ -189,7 +189,7 @@ def test_sigkill_leaves_a_loadable_checkpoint_and_metrics(tmp_path):
     proc.communicate(timeout=60)
     agent_config, train_config = configs_from_dict(read_config(out), out)
     trainer = jax_native.JaxNativeTrainer(agent_config, train_config)
-    runner, header = checkpoint.load(driver.latest_checkpoint(out),
+    runner, header = checkpoint.load(checkpoint.latest_checkpoint(out),
                                      trainer.state_template())
     assert int(runner.step[0]) == header["step"] > 0
     assert len(read_metrics(out)) >= len(header["rows"])

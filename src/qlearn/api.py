@@ -28,6 +28,7 @@ from qlearn.experiment.compare import run_compare as compare
 from qlearn.experiment.compile_cache import enable_compilation_cache
 from qlearn.experiment.configs import RunConfigs, make_configs, resolve_run
 from qlearn.experiment.driver import claim, drive, resume, run_trial
+from qlearn.experiment import trackers
 from qlearn.experiment.early_stop import StopRule
 from qlearn.experiment.results import CHECKPOINTS, TrainResult, load, load_params
 from qlearn.experiment.run_folder import check_output_path, folder_config
@@ -47,7 +48,7 @@ def train(config=None, *, env: str | None = None, seeds: int = 1,
           out: str | Path | None = None, progress: bool = False, tensorboard: bool = True,
           on_chunk: Callable[[list[dict]], bool | None] | None = None, distributed: str = "",
           train_config: TrainConfig | None = None, stop_at_return: float | None = None,
-          stop_patience: int = 1, **train_options) -> TrainResult:
+          stop_patience: int = 1, track=None, **train_options) -> TrainResult:
     """Train any algorithm (``qlearn algos``: DQN, QR-DQN, IQN, PQN, QT-Opt): on a
     JAX-native environment, one vmapped program for all seeds; on a Gymnasium one
     (``loop="host"``, or any id gymnax does not know), the host loop, one seed.
@@ -73,6 +74,11 @@ def train(config=None, *, env: str | None = None, seeds: int = 1,
         writes nothing.
       progress: show a progress bar on stderr.
       tensorboard: write TensorBoard event files into the run folder.
+      track: trackers beside TensorBoard and the CSV files: "wandb" (Weights & Biases,
+        ``qlearn[wandb]``), "mlflow" (``qlearn[mlflow]``), a ``module:Class`` path or
+        any object with ``qlearn.experiment.trackers.Tracker``'s methods, or a list of
+        them. Each is given the resolved config, every chunk's loss, mean |TD error|,
+        epsilon, step size and throughput, and every evaluation's metrics.
       on_chunk: called with the new metrics rows after every evaluation; returning False
         or raising ``qlearn.StopTraining`` ends the run early, cleanly (a checkpoint and
         the final files, the reason in RUN/stopped.json and ``stopped_early``).
@@ -100,6 +106,7 @@ def train(config=None, *, env: str | None = None, seeds: int = 1,
     stop_rule = None if stop_at_return is None else StopRule(stop_at_return, stop_patience)
     if stop_rule is not None:
         stop_rule.validate()
+    track = trackers.resolve(track)  # a bad name is refused before anything is written
     if isinstance(config, RunConfigs) or train_config is not None:
         if train_options or distributed or config is None or (
                 train_config is not None and isinstance(config, RunConfigs)):
@@ -115,7 +122,8 @@ def train(config=None, *, env: str | None = None, seeds: int = 1,
         # a folder holding another run is refused before anything is built
         with claim(out, folder_config(config, train_config, stop_rule=stop_rule)):
             return drive(select.make_trainer(config, train_config, run.env), out, progress,
-                         tensorboard, on_chunk, stop_rule=stop_rule, env=run.env)
+                         tensorboard, on_chunk, stop_rule=stop_rule, env=run.env,
+                         track=track)
     from qlearn.distributed import apex
 
     extra = {"distributed": {"kind": "apex", **dataclasses.asdict(apex_config)}}
@@ -123,7 +131,7 @@ def train(config=None, *, env: str | None = None, seeds: int = 1,
         trainer = apex.make_trainer(config, train_config, apex_config)
         try:
             return drive(trainer, out, progress, tensorboard, on_chunk, extra_config=extra,
-                         stop_rule=stop_rule)
+                         stop_rule=stop_rule, track=track)
         finally:
             trainer.close()
 

@@ -240,23 +240,35 @@ class DQN:
         the first steps, or the distributional heads' losses. ``keys``: noise of the
         online forward, the target and the online selector (noisy nets);
         ``fraction_keys``: their fractions (IQN)."""
+        loss, (errors, _) = self._loss_and_abs_td(params, target_params, hyperparams, window,
+                                                  keys, fraction_keys)
+        return loss, errors
+
+    def _loss_and_abs_td(self, params, target_params, hyperparams, window, keys,
+                         fraction_keys):
+        """``loss``, with the batch's mean |TD error| (``value_heads``' ``abs_td``) beside
+        the per-window errors: (loss, (errors [batch], mean |TD error|))."""
         first = jax.tree_util.tree_map(lambda x: x[:, 0], window.transitions)
         fractions = self.head.fractions(fraction_keys[0], first.obs.shape[0], ONLINE)
         out = self.outputs(params, first.obs, keys[0], fractions)
         y = self.targets(params, target_params, hyperparams, window, keys[1:],
                          fraction_keys[1:])
-        return self.head.loss(out, first.action, y, fractions, hyperparams, self.config.loss,
-                              window.weights)
+        loss, errors = self.head.loss(out, first.action, y, fractions, hyperparams,
+                                      self.config.loss, window.weights)
+        abs_td = jnp.mean(self.head.abs_td(out, first.action, y, hyperparams))
+        return loss, (errors, jax.lax.stop_gradient(abs_td))
 
     def update_with_priorities(self, state: DQNState, hyperparams, batch: uniform.Window):
-        """One gradient step. Returns (new state, loss, priorities [batch]
-        |error|^alpha + eps of the windows, for ``prioritized.update_priorities``)."""
+        """One gradient step. Returns (new state, stats: {"loss", "abs_td"} (the batch's
+        mean loss and mean |TD error|), priorities [batch] |error|^alpha + eps of the
+        windows, for ``prioritized.update_priorities``)."""
         keys, fraction_keys, noise_key = (None, None, None), (None, None, None), state.noise_key
         if self.config.noisy_nets:
             noise_key, *keys = jax.random.split(state.noise_key, 4)
         elif self.head.sampled:  # IQN (noisy nets are refused with it)
             noise_key, *fraction_keys = jax.random.split(state.noise_key, 4)
-        (loss, errors), grads = jax.value_and_grad(self.loss, has_aux=True)(
+        (loss, (errors, abs_td)), grads = jax.value_and_grad(self._loss_and_abs_td,
+                                                             has_aux=True)(
             state.params, state.target_params, hyperparams, batch, tuple(keys),
             tuple(fraction_keys)
         )
@@ -266,12 +278,19 @@ class DQN:
         new_state = DQNState(params, state.target_params, opt_state, noise_key)
         priorities = prioritized.priority(jax.lax.stop_gradient(errors),
                                           hyperparams["priority_exponent"])
-        return new_state, loss, priorities
+        return new_state, {"loss": loss, "abs_td": abs_td}, priorities
 
     def update(self, state: DQNState, hyperparams, batch: uniform.Window):
-        """One gradient step on a batch of windows. Returns (new state, loss)."""
-        state, loss, _ = self.update_with_priorities(state, hyperparams, batch)
-        return state, loss
+        """One gradient step on a batch of windows. Returns (new state, stats:
+        {"loss", "abs_td"})."""
+        state, stats, _ = self.update_with_priorities(state, hyperparams, batch)
+        return state, stats
+
+    def learning_rate(self, state: DQNState, hyperparams):
+        """The step size of the next gradient step (``optimizers.current_rate``)."""
+        decay = self.config.learning_rate_decay and self.total_updates is not None
+        return optimizers.current_rate(hyperparams, state.opt_state, decay,
+                                       self.total_updates or 1)
 
     def update_target(self, state: DQNState, hyperparams) -> DQNState:
         """target <- tau * online + (1 - tau) * target (tau = 1: hard copy)."""

@@ -4,6 +4,7 @@ Every float (clipping threshold, epsilon, step size) is a traced hyperparameter.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import optax
 
@@ -15,11 +16,27 @@ def make(hyperparams, kind: str = "adam", decay: bool = False,
     scale = (optax.scale_by_radam(eps=hyperparams["adam_eps"]) if kind == "radam"
              else optax.scale_by_adam(eps=hyperparams["adam_eps"]))
     if decay:
-        total = max(1, int(total_updates))
         step_size = optax.scale_by_schedule(
-            lambda count: -hyperparams["learning_rate"]
-            * jnp.maximum(1.0 - count / total, 0.0))
+            lambda count: -_decayed(hyperparams, count, total_updates))
     else:
         step_size = optax.scale(-hyperparams["learning_rate"])
     return optax.chain(optax.clip_by_global_norm(hyperparams["max_grad_norm"]), scale,
                        step_size)
+
+
+def _decayed(hyperparams, count, total_updates: int):
+    """learning_rate x max(1 - count / total_updates, 0)."""
+    return hyperparams["learning_rate"] * jnp.maximum(
+        1.0 - count / max(1, int(total_updates)), 0.0)
+
+
+def current_rate(hyperparams, opt_state, decay: bool = False, total_updates: int = 1):
+    """The step size ``make``'s optimiser (same ``decay`` and ``total_updates``) applies
+    at its next update from ``opt_state``: learning_rate, or its decayed value after the
+    gradient steps the state has counted."""
+    if not decay:
+        return jnp.asarray(hyperparams["learning_rate"], jnp.float32)
+    is_schedule = lambda node: isinstance(node, optax.ScaleByScheduleState)
+    [schedule] = [node for node in jax.tree_util.tree_leaves(opt_state, is_leaf=is_schedule)
+                  if is_schedule(node)]
+    return jnp.asarray(_decayed(hyperparams, schedule.count, total_updates), jnp.float32)

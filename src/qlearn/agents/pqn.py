@@ -144,14 +144,20 @@ class PQN:
 
     def update(self, state: PQNState, hyperparams, batch):
         """One gradient step on a minibatch (with batch_norm, the running averages move
-        with it). Returns (new state, loss)."""
+        with it). Returns (new state, stats: {"loss", "abs_td"}, the minibatch's mean
+        loss and mean |TD error|)."""
         trainable, batch_stats = split_variables(state.params)
-        (loss, (_, batch_stats)), grads = jax.value_and_grad(self.loss, has_aux=True)(
+        (loss, (td, batch_stats)), grads = jax.value_and_grad(self.loss, has_aux=True)(
             trainable, hyperparams, batch, batch_stats)
         updates, opt_state = self._optimizer(hyperparams).update(grads, state.opt_state,
                                                                  trainable)
         return PQNState({**optax.apply_updates(trainable, updates), **batch_stats},
-                        opt_state), loss
+                        opt_state), {"loss": loss, "abs_td": jnp.mean(jnp.abs(td))}
+
+    def learning_rate(self, state: PQNState, hyperparams):
+        """The step size of the next gradient step (``optimizers.current_rate``)."""
+        return optimizers.current_rate(hyperparams, state.opt_state,
+                                       self.config.learning_rate_decay, self.total_updates)
 
     def example_action(self):
         """One unbatched action."""

@@ -157,13 +157,19 @@ class QTOpt:
         return losses.td_loss(td.reshape(-1), self.config.loss), td
 
     def update(self, state: QTOptState, hyperparams, batch: Transition):
-        """One gradient step on both critics. Returns (new state, loss)."""
+        """One gradient step on both critics. Returns (new state, stats: {"loss",
+        "abs_td"}, the batch's mean loss and mean |TD error| over both critics)."""
         key, cem_key = jax.random.split(state.key)
-        (loss, _), grads = jax.value_and_grad(self.loss, has_aux=True)(
+        (loss, td), grads = jax.value_and_grad(self.loss, has_aux=True)(
             state.params, state.target_params, hyperparams, batch, cem_key)
         updates, opt_state = optimizers.make(hyperparams).update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
-        return QTOptState(params, state.target_params, opt_state, key), loss
+        return (QTOptState(params, state.target_params, opt_state, key),
+                {"loss": loss, "abs_td": jnp.mean(jnp.abs(td))})
+
+    def learning_rate(self, state: QTOptState, hyperparams):
+        """The (constant) step size."""
+        return optimizers.current_rate(hyperparams, state.opt_state)
 
     def update_target(self, state: QTOptState, hyperparams) -> QTOptState:
         """target <- tau * online + (1 - tau) * target (Polyak averaging)."""

@@ -60,6 +60,13 @@ def add_parsers(sub, algo: str = "dqn") -> None:
     train.add_argument("--out", type=parse_path, default=None,
                        help="run folder (default: runs/dqn-ENV-TIMESTAMP)")
     train.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    train.add_argument("--track", action="append", default=None, metavar="NAME",
+                       help="also log to wandb (Weights & Biases, qlearn[wandb]), mlflow "
+                       "(qlearn[mlflow]) or a tracker's module:Class; repeatable (every "
+                       "run logs to TensorBoard, metrics.csv and training.csv; a resumed "
+                       "run goes on in the trackers it used)")
+    train.add_argument("--no-tensorboard", action="store_true",
+                       help="write no TensorBoard event files")
     train.add_argument("--stop-at-return", dest="stop_at_return", type=float, default=None,
                        metavar="R", help="end the run once --stop-patience evaluations in "
                        "a row average at least R (mean over seeds), with a checkpoint and "
@@ -172,6 +179,7 @@ def add_parsers(sub, algo: str = "dqn") -> None:
 
 def _cmd_train(args) -> int:
     import qlearn.api as api
+    from qlearn.experiment import trackers
     from qlearn.agents.algorithms import algorithm_of, config_class
     from qlearn.distributed.apex_config import ApexConfig
     from qlearn.loops.train_config import TrainConfig
@@ -204,18 +212,21 @@ def _cmd_train(args) -> int:
         api.enable_compilation_cache()
         out = args.resume
         try:
-            result = api.resume(out, progress=not args.no_progress)
+            result = api.resume(out, progress=not args.no_progress,
+                                tensorboard=not args.no_tensorboard, track=args.track)
         except TrainingInterrupted as stopped:
             return _interrupted(stopped, out)
         return _report(result, out)
     # the same resolution as qlearn.train's (an env's own preset, Ape-X's loop)
     run = api.resolve_run(args.algo, distributed=args.distributed or "", **agent_fields,
                           **train_fields, **apex_fields)
+    track = trackers.resolve(args.track)  # refused before a folder is named
     name = f"{algorithm_of(run.agent).name}-{run.train.env}-{time.strftime('%Y%m%d-%H%M%S')}"
     out = check_output_path(args.out or Path("runs") / name)
     api.enable_compilation_cache()
     try:
-        result = api.train(run, out=out, progress=not args.no_progress, **stopping)
+        result = api.train(run, out=out, progress=not args.no_progress,
+                           tensorboard=not args.no_tensorboard, track=track, **stopping)
     except TrainingInterrupted as stopped:
         return _interrupted(stopped, out)
     return _report(result, out)

@@ -1,6 +1,8 @@
 """What a Q-network's head means, as strategies: each gives the network's outputs per
 action, Q for acting and evaluation, the bootstrap target of a replay window (double Q and
-n-step returns included), the loss and the per-window error that sets priorities.
+n-step returns included), the loss, the per-window error that sets priorities and the
+size of the TD error that the trackers report (``abs_td``: |mean of the target - Q(s, a)|,
+one number every head can give).
 
 * ``ScalarHead``: the outputs are Q(s, a) [B, A]; the target is the (corrected) n-step
   return of ``qlearn.core.multistep``; the loss is the TD loss; the error the TD error.
@@ -85,6 +87,15 @@ class ScalarHead:
         td = jax.vmap(targets.td_error)(out, actions, y)
         return losses.td_loss(td, loss_kind, weights), td
 
+    def target_means(self, y, hyperparams=None):
+        """The means [B] of the targets y: the targets themselves."""
+        return y
+
+    def abs_td(self, out, actions, y, hyperparams=None):
+        """|E[target] - Q(s, a)| [B]: the size of the TD error of the taken actions."""
+        q = jnp.take_along_axis(self.q_values(out, hyperparams), actions[:, None], axis=-1)
+        return jnp.abs(self.target_means(y, hyperparams) - q[:, 0])
+
 
 class CategoricalHead(ScalarHead):
     """C51's logits on ``num_atoms`` atoms spanning [v_min, v_max] (traced when the
@@ -118,6 +129,10 @@ class CategoricalHead(ScalarHead):
         errors = categorical.cross_entropy(y, _taken(out, actions))
         return _weighted_mean(errors, weights), errors
 
+    def target_means(self, y, hyperparams=None):
+        """The means [B] of the target distributions y [B, K] on the support."""
+        return jnp.sum(y * self.atoms(hyperparams), axis=-1)
+
 
 class QuantileHead(ScalarHead):
     """QR-DQN's ``num_quantiles`` quantile values per action at the fixed midpoints."""
@@ -149,6 +164,10 @@ class QuantileHead(ScalarHead):
         errors = jax.vmap(quantile.quantile_huber_loss, in_axes=(0, 0, 0, None))(
             taken, y, taus, hyperparams["kappa"])
         return _weighted_mean(errors, weights), errors
+
+    def target_means(self, y, hyperparams=None):
+        """The means [B] of the target quantiles y [B, N']."""
+        return jnp.mean(y, axis=-1)
 
 
 class ImplicitQuantileHead(QuantileHead):

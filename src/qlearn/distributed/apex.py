@@ -66,7 +66,6 @@ import time
 import uuid
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from qlearn.distributed import ray_runtime
@@ -178,6 +177,7 @@ class ApexTrainer(ApexCheckpoints, interfaces.Trainer):
         count.
         """
         start, num_iterations, evaluate = plan
+        before = skeleton.update_totals(state.book)
         if state.restored:  # a checkpoint's state: its shards, then new actors
             self._start(state, hyperparams, state.snapshots)
             state.restored, state.snapshots = False, None
@@ -216,7 +216,8 @@ class ApexTrainer(ApexCheckpoints, interfaces.Trainer):
         if planned_end >= self.final_step:  # the run's last chunk
             self.stop()
         self.learner_updates = state.updates
-        return state, self.local.close_chunk(state, hyperparams, evaluate, self.epsilons[0])
+        return state, self.local.close_chunk(state, hyperparams, evaluate, self.epsilons[0],
+                                             before)
 
     def view(self, state: ApexState) -> interfaces.View:
         return self.local.view(state)
@@ -287,15 +288,15 @@ class ApexTrainer(ApexCheckpoints, interfaces.Trainer):
         state.key, choose_key = jax.random.split(state.key)
         if self.prioritized:
             totals = np.asarray([stats["priority_total"] for _, stats in replies], np.float32)
-            state.agent, loss_sum, shard, new = self._learn(
+            state.agent, sums, shard, new = self._learn(
                 state.agent, hyperparams, stacked, totals, sizes, choose_key, state.step)
             self._send_priorities(np.asarray(shard), jax.device_get(new))
         else:
-            state.agent, loss_sum = self._learn(state.agent, hyperparams, stacked, sizes,
+            state.agent, sums = self._learn(state.agent, hyperparams, stacked, sizes,
                                                 choose_key)
         covered_before = self._covered(state.updates)
         state.updates += m
-        state.book = skeleton.count_losses(state.book, loss_sum, m)
+        state.book = skeleton.count_losses(state.book, sums, m)
         # The target update fires by the learner's clock (the env steps its updates stand
         # for), not the accepted count: while actors wait on back-pressure the count stands
         # still but the learner goes on, as the host loop's updates and steps go together.
@@ -322,7 +323,7 @@ class ApexTrainer(ApexCheckpoints, interfaces.Trainer):
         over all shards is its priority / the sum of all; its importance weight is
         (N P)^-beta over the batch maximum (N: the stored transitions, beta at ``step``).
         The M batches are drawn before the first update, so the updates of a call see
-        the priorities of its start. Returns (agent state, loss sum, each slot's shard
+        the priorities of its start. Returns (agent state, stat sums, each slot's shard
         [M, B], and the slots' sources, indices, draw counts and new priorities)."""
         shard = pick_sources(totals, key, stacked["priority"].shape[1:3])
         picked = take_sources(stacked, shard)
@@ -331,16 +332,16 @@ class ApexTrainer(ApexCheckpoints, interfaces.Trainer):
         batches = picked["window"].replace(weights=weights)
 
         def one(carry, batch):
-            agent_state, loss_sum = carry
-            agent_state, loss, priorities = self.agent.update_with_priorities(
+            agent_state, sums = carry
+            agent_state, stats, priorities = self.agent.update_with_priorities(
                 agent_state, hyperparams, batch)
-            return (agent_state, loss_sum + loss), priorities
+            return (agent_state, skeleton.add_stats(sums, stats)), priorities
 
-        (agent_state, loss_sum), priorities = jax.lax.scan(
-            one, (agent_state, jnp.zeros((), jnp.float32)), batches)
+        (agent_state, sums), priorities = jax.lax.scan(
+            one, (agent_state, skeleton.zero_stats()), batches)
         new = {"source": picked["source"], "indices": batches.indices,
                "drawn_at": picked["drawn_at"], "priorities": priorities}
-        return agent_state, loss_sum, shard, new
+        return agent_state, sums, shard, new
 
     def _send_priorities(self, shard, new: dict) -> None:
         """Each shard's slots' new priorities (the others' marked -1). Not awaited: a

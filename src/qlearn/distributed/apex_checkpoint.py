@@ -78,7 +78,7 @@ class ApexCheckpoints:
         return skeleton.Bookkeeping(heldout_obs=heldout, best_params=agent.params,
                                     best_eval_return=count, finished_return_sum=count,
                                     finished_count=count, loss_sum=count, loss_count=count,
-                                    evaluations=count)
+                                    abs_td_sum=count, evaluations=count)
 
     def state_template(self, folder=None) -> dict:
         """Shapes and dtypes of the checkpoint's tree (nothing computed)."""

@@ -11,16 +11,23 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
+import warnings
 from pathlib import Path
 
 import jax
 import numpy as np
 from flax import serialization, traverse_util
 
-from qlearn.errors import CorruptFileError, RunFolderError
+from qlearn.errors import CorruptFileError, QlearnWarning, RunFolderError
 from qlearn.experiment.run_folder import write_atomic
 
 MAGIC = b"QLEARN-CHECKPOINT 1\n"
+# Leaves added to the state after format 1 was first written, by their last path
+# component: a file without one (written by an earlier version) is read with zeros there.
+# The bookkeeping's |TD error| sum only feeds the trackers, so a resume stays exact.
+LATER_LEAVES = ("abs_td_sum",)
+_STEP_FILE = re.compile(r"step_(\d+)\.ckpt$")
 
 
 def dumps(tree, header: dict | None = None) -> bytes:
@@ -87,6 +94,14 @@ def load(path: Path, template, data: bytes | None = None):
     state = payload["state"]
     expected = traverse_util.flatten_dict(serialization.to_state_dict(template), sep="/")
     found = traverse_util.flatten_dict(state, sep="/") if isinstance(state, dict) else {}
+    for name in set(expected) - set(found) if found else ():
+        if name.rsplit("/", 1)[-1] in LATER_LEAVES:
+            found[name] = np.zeros(np.shape(expected[name]), expected[name].dtype)
+            *parents, leaf = name.split("/")
+            node = state
+            for key in parents:
+                node = node[key]
+            node[leaf] = found[name]
     if set(expected) != set(found):
         missing = sorted(set(expected) - set(found))[:3]
         extra = sorted(set(found) - set(expected))[:3]
@@ -105,3 +120,43 @@ def load(path: Path, template, data: bytes | None = None):
                 f"{got.dtype}{list(got.shape)} in the file, "
                 f"{np.dtype(leaf.dtype)}{list(np.shape(leaf))} expected)")
     return serialization.from_state_dict(template, state), json.loads(payload["header"])
+
+
+# ----- a run folder's checkpoints/step_<N>.ckpt ----------------------------------------
+def checkpoint_files(run_dir: Path) -> list[Path]:
+    """The full checkpoints of a run folder, oldest first by env step (not by name)."""
+    found = [(int(m.group(1)), path) for path in (Path(run_dir) / "checkpoints").glob(
+        "step_*.ckpt") if (m := _STEP_FILE.search(path.name))]
+    return [path for _, path in sorted(found)]
+
+
+def latest_checkpoint(run_dir: Path) -> Path:
+    """The newest full checkpoint of a run folder."""
+    found = checkpoint_files(run_dir)
+    if not found:
+        raise RunFolderError(f"{run_dir}: no checkpoint to resume from")
+    return found[-1]
+
+
+def newest_intact(paths, read=None):
+    """The first of ``paths`` (newest first) whose file passes ``read`` (default: its
+    checksum), as (path, what ``read`` returned); each corrupt one skipped with a
+    one-line QlearnWarning. None when none is intact."""
+    read = read or (lambda path: verify(path))
+    for path in paths:
+        try:
+            return path, read(path)
+        except CorruptFileError as error:
+            warnings.warn(f"{error}; falling back to the previous checkpoint", QlearnWarning,
+                          stacklevel=2)
+    return None
+
+
+def write_run_checkpoint(out: Path, step: int, data: bytes, keep: int) -> Path:
+    """Write the checkpoint file bytes ``data`` as checkpoints/step_<step>.ckpt
+    (atomically) and delete all but the newest ``keep`` (by step)."""
+    path = Path(out) / "checkpoints" / f"step_{step:012d}.ckpt"
+    write_atomic(path, data)
+    for old in checkpoint_files(out)[:-keep]:
+        old.unlink()
+    return path

@@ -18,20 +18,21 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import re
 import shutil
 import signal
 import threading
-import warnings
+import time
 from pathlib import Path
 from typing import Callable
 
 import jax
 import numpy as np
 
-from qlearn.errors import (CorruptFileError, QlearnWarning, RunFolderError, RunWriteError,
+from qlearn.errors import (RunFolderError, RunWriteError,
                            TrainingDiverged, TrainingInterrupted, os_error_message)
-from qlearn.experiment import checkpoint, early_stop, interrupts
+from qlearn.experiment import checkpoint, early_stop, interrupts, trackers
+from qlearn.experiment.checkpoint import checkpoint_files, newest_intact, \
+    write_run_checkpoint
 from qlearn.experiment.clock import process_seconds
 from qlearn.experiment.configs import comparable, configs_from_dict
 from qlearn.experiment.early_stop import StopRule
@@ -39,14 +40,12 @@ from qlearn.experiment.preflight import check_memory, warn_cannot_learn
 from qlearn.experiment.progress import ProgressBar
 from qlearn.experiment.results import TrainResult, is_finished, write_final
 from qlearn.experiment.run_folder import RunWriter, check_output_path, \
-    folder_config, hold, read_config, rows_from_metrics, same_config, write_atomic
+    folder_config, hold, read_config, rows_from_metrics, same_config
 from qlearn.loops import select, skeleton
 
 # The lock every writer of a run folder holds (train, resume, sweep trials, Ape-X):
 # ``with hold_run_folder(path): ...`` (``qlearn.experiment.run_folder.hold``).
 hold_run_folder = hold
-
-_STEP_FILE = re.compile(r"step_(\d+)\.ckpt$")
 
 # The agent fields a divergence's message names (what to change to avoid it).
 _DIVERGENCE_FIELDS = ("learning_rate", "max_grad_norm")
@@ -111,45 +110,6 @@ def stopping_at_chunk_end() -> bool:
     return any(stop.started and stop._previous for stop in ACTIVE)
 
 
-def checkpoint_files(run_dir: Path) -> list[Path]:
-    """The full checkpoints of a run folder, oldest first by env step (not by name)."""
-    found = [(int(m.group(1)), path) for path in (Path(run_dir) / "checkpoints").glob(
-        "step_*.ckpt") if (m := _STEP_FILE.search(path.name))]
-    return [path for _, path in sorted(found)]
-
-
-def latest_checkpoint(run_dir: Path) -> Path:
-    """The newest full checkpoint of a run folder."""
-    found = checkpoint_files(run_dir)
-    if not found:
-        raise RunFolderError(f"{run_dir}: no checkpoint to resume from")
-    return found[-1]
-
-
-def newest_intact(paths, read=None):
-    """The first of ``paths`` (newest first) whose file passes ``read`` (default: its
-    checksum), as (path, what ``read`` returned); each corrupt one skipped with a
-    one-line QlearnWarning. None when none is intact."""
-    read = read or (lambda path: checkpoint.verify(path))
-    for path in paths:
-        try:
-            return path, read(path)
-        except CorruptFileError as error:
-            warnings.warn(f"{error}; falling back to the previous checkpoint", QlearnWarning,
-                          stacklevel=2)
-    return None
-
-
-def write_run_checkpoint(out: Path, step: int, data: bytes, keep: int) -> Path:
-    """Write the checkpoint file bytes ``data`` as checkpoints/step_<step>.ckpt
-    (atomically) and delete all but the newest ``keep`` (by step)."""
-    path = Path(out) / "checkpoints" / f"step_{step:012d}.ckpt"
-    write_atomic(path, data)
-    for old in checkpoint_files(out)[:-keep]:
-        old.unlink()
-    return path
-
-
 def load_state(trainer, path, refusal: str, data: bytes | None = None):
     """(state, header) of the full checkpoint ``path`` (or its bytes ``data``), refused
     with a RunFolderError when written for another configuration than ``trainer``'s."""
@@ -172,7 +132,8 @@ def drive(trainer, out=None, progress: bool = False, tensorboard: bool = True,
           on_chunk: Callable[[list[dict]], None] | None = None, state=None, rows=None,
           wall_offset: float = 0.0, checkpoint_sink=None, handle_signals: bool = True,
           extra_config: dict | None = None, resuming: bool = False,
-          resumed_from=None, stop_rule: StopRule | None = None, env=None) -> TrainResult:
+          resumed_from=None, stop_rule: StopRule | None = None, env=None,
+          track=None) -> TrainResult:
     """Run ``trainer`` to its end and own everything around it.
 
     Args:
@@ -195,6 +156,8 @@ def drive(trainer, out=None, progress: bool = False, tensorboard: bool = True,
       stop_rule: end the run once an evaluation return is reached (``early_stop``); it
         is recorded in config.json.
       env: the env object given in Python, kept on the result (its ``policy``).
+      track: more trackers for every chunk's and evaluation's rows ("wandb", "mlflow",
+        tracker objects: ``qlearn.experiment.trackers``), started before the first.
     Returns:
       TrainResult.
     Raises:
@@ -207,12 +170,13 @@ def drive(trainer, out=None, progress: bool = False, tensorboard: bool = True,
     """
     out = None if out is None else check_output_path(out)
     check_memory(trainer)  # before anything is allocated or written
+    track = trackers.resolve(track)
     fresh = state is None and not resuming
     with contextlib.nullcontext() if out is None else \
             claim(out, run_config(trainer, extra_config, stop_rule) if fresh else None):
         result = _drive(trainer, out, progress, tensorboard, on_chunk, state, rows,
                         wall_offset, checkpoint_sink, handle_signals, extra_config,
-                        resuming, resumed_from, stop_rule)
+                        resuming, resumed_from, stop_rule, track)
     result.env = env
     return result
 
@@ -232,8 +196,9 @@ def claim(out, config: dict | None = None):
 
     A folder this same run left before its first checkpoint (its first write failed, or
     it was killed early) holds nothing to keep: it is accepted again, its partial
-    metrics and TensorBoard logs cleared. ``train`` claims its folder before building
-    anything, so that a folder in use is refused at once."""
+    metrics, TensorBoard logs and tracker ids (a new W&B or MLflow run) cleared.
+    ``train`` claims its folder before building anything, so that a folder in use is
+    refused at once."""
     if out is None:
         yield None
         return
@@ -244,7 +209,8 @@ def claim(out, config: dict | None = None):
                 raise RunFolderError(f"{out}: already holds a run; choose another folder, "
                                      f"or continue it with resume")
             shutil.rmtree(out / "tb", ignore_errors=True)
-            (out / "metrics.csv").unlink(missing_ok=True)
+            for name in ("metrics.csv", "training.csv", trackers.STATE_FILE):
+                (out / name).unlink(missing_ok=True)
         yield out
 
 
@@ -258,18 +224,22 @@ def _left_unstarted(out: Path, config: dict) -> bool:
 
 def _drive(trainer, out, progress, tensorboard, on_chunk, state, rows, wall_offset,
            checkpoint_sink, handle_signals, extra_config, resuming, resumed_from,
-           stop_rule):
+           stop_rule, track):
     """``drive``, its folder (if any) held."""
     agent_config, train_config = trainer.agent_config, trainer.train_config
     if state is None and not resuming:
         warn_cannot_learn(agent_config, train_config)
     config = run_config(trainer, extra_config, stop_rule)
     out = Path(out) if out is not None else None
-    writer = RunWriter(out, config, tensorboard, rows) if out is not None else None
-    rows = list(rows or [])
-    bar = ProgressBar(train_config.total_steps) if progress else None
     saved = {"step": 0 if state is None else int(jax.device_get(trainer.view(state).step)[0]),
              "path": None if resumed_from is None else Path(resumed_from)}
+    # the run folder's files and trackers, or the trackers alone for a run without one
+    writer = RunWriter(out, config, tensorboard, rows, trackers=track,
+                       resumed_step=None if state is None else saved["step"]) \
+        if out is not None else trackers.Fanout(track, config) if track else None
+    rows = list(rows or [])
+    bar = ProgressBar(train_config.total_steps) if progress else None
+    pace = {"step": saved["step"], "time": time.perf_counter()}  # the last chunk's end
     stop = StopRequest(handle_signals, saved["step"], saved["path"])
     watch = early_stop.Watch(stop_rule, on_chunk, rows)
     checkpointing = out is not None or checkpoint_sink is not None
@@ -278,6 +248,11 @@ def _drive(trainer, out, progress, tensorboard, on_chunk, state, rows, wall_offs
         stop.started = True  # a chunk has ended: from now on a signal waits for a checkpoint
         step = int(metrics["step"][0])
         wall = wall_offset + process_seconds()
+        now = time.perf_counter()
+        if writer is not None:
+            writer.log_training(trackers.training_rows(metrics, step - pace["step"],
+                                                       now - pace["time"], wall))
+        pace.update(step=step, time=now)
         if metrics["evaluated"].any():
             new = rows_from_metrics(metrics, wall)
             rows.extend(new)
@@ -337,7 +312,8 @@ def _drive(trainer, out, progress, tensorboard, on_chunk, state, rows, wall_offs
 
 
 def resume(run_dir: str | Path, progress: bool = False, tensorboard: bool = True,
-           on_chunk: Callable[[list[dict]], None] | None = None, env=None) -> TrainResult:
+           on_chunk: Callable[[list[dict]], None] | None = None, env=None,
+           track=None) -> TrainResult:
     """Continue a run from its newest full checkpoint, exactly as if never interrupted.
 
     The configs come from the folder's config.json, so nothing is given twice. The
@@ -355,6 +331,8 @@ def resume(run_dir: str | Path, progress: bool = False, tensorboard: bool = True
       tensorboard: go on writing TensorBoard event files into the run folder.
       on_chunk: called with the new metrics rows after every evaluation.
       env: the env object of a run given one that config.json cannot name (``load``).
+      track: its trackers (``drive``); None: the named ones the run was logging to
+        (RUN/trackers.json: the same W&B or MLflow run goes on).
 
     Returns:
       TrainResult of the whole run, the rows before the checkpoint included.
@@ -369,6 +347,8 @@ def resume(run_dir: str | Path, progress: bool = False, tensorboard: bool = True
     run_dir = Path(run_dir)
     config = read_config(run_dir)
     agent_config, train_config = configs_from_dict(config, run_dir, env)
+    if track is None:
+        track = [name for name in trackers.read_state(run_dir) if name in trackers.NAMED]
     rule = early_stop.rule_from_config(config)
     stopped = early_stop.read_stopped(run_dir)
     if stopped is not None:
@@ -388,7 +368,7 @@ def resume(run_dir: str | Path, progress: bool = False, tensorboard: bool = True
             if not found and not is_finished(run_dir):
                 # it stopped before its first checkpoint: start it as a fresh run would
                 return drive(trainer, run_dir, progress, tensorboard, on_chunk, resuming=True,
-                             stop_rule=rule, env=env)
+                             stop_rule=rule, env=env, track=track)
             if not trainer.resumable:
                 raise RunFolderError(f"{run_dir}: runs of {type(trainer).__name__} cannot "
                                      f"resume; start a new run")
@@ -400,7 +380,7 @@ def resume(run_dir: str | Path, progress: bool = False, tensorboard: bool = True
             path, (state, header) = loaded
             return drive(trainer, run_dir, progress, tensorboard, on_chunk, state=state,
                          rows=header["rows"], wall_offset=header["wall_s"], resuming=True,
-                         resumed_from=path, stop_rule=rule, env=env)
+                         resumed_from=path, stop_rule=rule, env=env, track=track)
         finally:
             trainer.close()
 

@@ -5,7 +5,10 @@ Layout::
     RUN/
       config.json         resolved configuration (agent, train, format version)
       metrics.csv         one row per evaluation per seed, appended after every chunk
+      training.csv        one row per chunk per seed (``trackers.TRAINING_COLUMNS``)
       tb/seed_<i>/        TensorBoard event files, one folder per seed
+      trackers.json       what the W&B or MLflow tracker needs to find its run again
+      wandb/              W&B's local files (with ``track="wandb"``)
       checkpoints/step_<N>.ckpt   full state of the run at env step N (the newest K kept)
       checkpoints/final.msgpack   final parameters of every seed (stacked on axis 0)
       checkpoints/best.msgpack    parameters of each seed's best greedy evaluation
@@ -239,58 +242,92 @@ def rows_from_metrics(metrics: dict, wall_s: float) -> list[dict]:
 
 
 class RunWriter:
-    """Creates (or, with ``rows``, reopens) the run folder and streams metrics into it.
+    """Creates (or, with ``rows``, reopens) the run folder and streams metrics into it:
+    evaluation rows into metrics.csv, chunk rows into training.csv
+    (``trackers.TRAINING_COLUMNS``), both into TensorBoard (``tensorboard``) and the
+    other ``trackers`` (``qlearn.experiment.trackers``), started before anything is
+    written.
 
     ``rows``: metrics already recorded (a resumed run's checkpoint holds them);
-    metrics.csv is rewritten to exactly these before new rows are appended, and each
-    TensorBoard log gets a restart marker at the step after the last of them
+    metrics.csv is rewritten to exactly these before new rows are appended, training.csv
+    keeps its rows up to ``resumed_step`` (the checkpoint's step; default the last of
+    ``rows``), and each TensorBoard log gets a restart marker at the step after it
     (``purge_step``): TensorBoard hides what the interrupted process logged after its
-    checkpoint, which the resumed run logs again. ``columns``:
-    those of metrics.csv, "seed" and "step" first and "wall_s" last (default: a DQN or
-    QT-Opt run's; tabular runs have their own, ``qlearn.experiment.tabular_run``).
+    checkpoint, which the resumed run logs again. ``columns``: those of metrics.csv,
+    "seed" and "step" first and "wall_s" last (default: a DQN or QT-Opt run's; tabular
+    runs have their own, ``qlearn.experiment.tabular_run``).
     """
 
     def __init__(self, run_dir: Path, config: dict, tensorboard: bool = True,
-                 rows: list[dict] | None = None, columns: tuple[str, ...] = METRIC_COLUMNS):
-        self.run_dir = Path(run_dir)
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        self.columns = tuple(columns)
-        write_config(self.run_dir, config)
-        self.metrics_path = self.run_dir / "metrics.csv"
-        text = io.StringIO()
-        writer = csv.DictWriter(text, self.columns)
-        writer.writeheader()
-        writer.writerows(rows or [])
-        write_atomic(self.metrics_path, text.getvalue().encode())
-        self._tb = None
-        if tensorboard:
-            from tensorboardX import SummaryWriter
+                 rows: list[dict] | None = None, columns: tuple[str, ...] = METRIC_COLUMNS,
+                 trackers=(), resumed_step: int | None = None):
+        from qlearn.experiment import trackers as tracking
 
-            num_seeds = config["train"]["num_seeds"]
-            purge = None if rows is None else int(max((r["step"] for r in rows),
-                                                      default=-1)) + 1
-            self._tb = [SummaryWriter(str(self.run_dir / "tb" / f"seed_{i}"),
-                                      purge_step=purge) for i in range(num_seeds)]
+        self.run_dir = Path(run_dir)
+        self.columns = tuple(columns)
+        last = None if rows is None else int(max((r["step"] for r in rows), default=-1)) \
+            if resumed_step is None else int(resumed_step)
+        chosen = list(trackers)
+        if tensorboard:
+            chosen.insert(0, tracking.TensorBoardTracker(config["train"]["num_seeds"],
+                                                         None if last is None else last + 1))
+        previous = tracking.read_state(self.run_dir) if rows is not None else {}
+        self.fanout = tracking.Fanout(chosen, config, self.run_dir, previous)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        write_config(self.run_dir, config)
+        if self.fanout.state != previous:
+            write_atomic(self.run_dir / tracking.STATE_FILE,
+                         json.dumps(self.fanout.state, indent=1).encode())
+        self.metrics_path = self.run_dir / "metrics.csv"
+        _write_csv(self.metrics_path, self.columns, rows or [])
+        self.training_path = self.run_dir / "training.csv"
+        self.training_columns = tracking.TRAINING_COLUMNS
+        kept = [] if last is None else [r for r in _read_rows(self.training_path)
+                                        if r["step"] <= last]
+        if kept or self.training_path.exists():
+            _write_csv(self.training_path, self.training_columns, kept)
 
     def append(self, rows: list[dict]) -> None:
-        """Append rows to metrics.csv (flushed) and to the TensorBoard logs."""
+        """Append an evaluation's rows to metrics.csv (flushed) and to the trackers."""
+        self._append_csv(self.metrics_path, self.columns, rows)
+        self.fanout.log_evaluation(rows)
+
+    def log_training(self, rows: list[dict]) -> None:
+        """Append a chunk's rows to training.csv and to the trackers."""
+        if not self.training_path.exists():
+            _write_csv(self.training_path, self.training_columns, [])
+        self._append_csv(self.training_path, self.training_columns, rows)
+        self.fanout.log_training(rows)
+
+    def _append_csv(self, path: Path, columns, rows: list[dict]) -> None:
         try:
-            with open(self.metrics_path, "a", newline="") as f:
-                csv.DictWriter(f, self.columns).writerows(rows)
+            with open(path, "a", newline="") as f:
+                csv.DictWriter(f, columns).writerows(rows)
                 f.flush()
                 os.fsync(f.fileno())
         except OSError as error:
-            raise (named(error, self.metrics_path) if not error.filename else error) from None
-        for row in rows if self._tb is not None else []:
-            for name in self.columns[2:-1]:
-                if not math.isnan(row[name]):
-                    self._tb[row["seed"]].add_scalar(name, row[name], row["step"])
-        for tb in self._tb or []:
-            tb.flush()
+            raise (named(error, path) if not error.filename else error) from None
 
     def close(self) -> None:
-        for writer in self._tb or []:
-            writer.close()
+        self.fanout.close()
+
+
+def _write_csv(path: Path, columns, rows: list[dict]) -> None:
+    text = io.StringIO()
+    writer = csv.DictWriter(text, columns)
+    writer.writeheader()
+    writer.writerows(rows)
+    write_atomic(path, text.getvalue().encode())
+
+
+def _read_rows(path: Path) -> list[dict]:
+    """The rows of a CSV file this module wrote, numbers parsed ([] when missing)."""
+    try:
+        with open(path, newline="") as f:
+            return [{k: int(v) if k in ("seed", "step") else float(v) for k, v in row.items()}
+                    for row in csv.DictReader(f)]
+    except (OSError, ValueError, TypeError):
+        return []
 
 
 def read_metrics(run_dir: Path) -> list[dict]:

@@ -83,7 +83,7 @@ def _host_counts(book: skeleton.Bookkeeping, evaluations: int) -> skeleton.Bookk
     """The bookkeeping with its accumulators as zero Python numbers: the host loop adds to
     them at every vector step, where a device scalar would cost a dispatch each time."""
     return book.replace(finished_return_sum=0.0, finished_count=0, loss_sum=0.0,
-                        loss_count=0, evaluations=evaluations)
+                        loss_count=0, abs_td_sum=0.0, evaluations=evaluations)
 
 
 class HostTrainer(host_state.HostCheckpoints, interfaces.Trainer):
@@ -164,15 +164,15 @@ class HostTrainer(host_state.HostCheckpoints, interfaces.Trainer):
         """
         buffer = self.replay.add_window(buffer, window, hyperparams["gamma"])
         key, learn_key = jax.random.split(key)
-        loss_sum = jnp.zeros((), jnp.float32)
+        sums = skeleton.zero_stats()
         if learn:
-            agent_state, buffer, loss_sum = skeleton.replay_gradient_steps(
+            agent_state, buffer, sums = skeleton.replay_gradient_steps(
                 self.agent, agent_state, buffer, hyperparams,
                 jax.random.split(learn_key, self.sizes.updates_per_iteration),
                 self.replay.sample, step, MAX_UNROLLED_UPDATES)
         if update_target:
             agent_state = self.agent.update_target(agent_state, hyperparams)
-        return agent_state, buffer, key, loss_sum
+        return agent_state, buffer, key, sums
 
     # ----- the run -----------------------------------------------------------------------
     def _seeds(self):
@@ -299,12 +299,12 @@ class HostTrainer(host_state.HostCheckpoints, interfaces.Trainer):
         state.replay_writes = state.replay_writes + self.replay.slot_writes(window)
         step_before = state.step - self.sizes.iteration_steps
         learn = state.step >= self.agent_config.learning_starts
-        state.agent, state.buffer, state.key, loss_sum = self._learn(
+        state.agent, state.buffer, state.key, sums = self._learn(
             state.agent, state.buffer, window, hyperparams, state.key, learn,
             skeleton.crossed(step_before, state.step, self.agent_config.target_update_period),
             state.step)
         if learn:
-            state.book = skeleton.count_losses(state.book, loss_sum,
+            state.book = skeleton.count_losses(state.book, sums,
                                                self.sizes.updates_per_iteration)
 
     def greedy_returns(self, params, seed: int, hyperparams=None) -> np.ndarray:
@@ -347,21 +347,24 @@ class HostTrainer(host_state.HostCheckpoints, interfaces.Trainer):
             self.resume_envs(state)
         if state.step != start:
             raise ValueError(f"the chunk starts at step {start}, the state is at {state.step}")
+        before = skeleton.update_totals(state.book)
         for _ in range(num_iterations):
             self._iteration(state, hyperparams)
         epsilon = self.agent.exploration_parameter(hyperparams, jnp.int32(state.step))
-        return state, self.close_chunk(state, hyperparams, evaluate, epsilon)
+        return state, self.close_chunk(state, hyperparams, evaluate, epsilon, before)
 
-    def close_chunk(self, state, hyperparams, evaluate: bool, epsilon) -> dict:
+    def close_chunk(self, state, hyperparams, evaluate: bool, epsilon, before) -> dict:
         """The end of a chunk: an evaluation if due, then the chunk's metrics.
 
         ``state``: any state with ``agent``, ``step`` and ``book`` (a HostState, or
-        ``qlearn.distributed.apex``'s). An evaluation runs the greedy episodes, values
-        the held-out states and closes the skeleton's bookkeeping. Returns the
-        JAX-native loop's metric names, each as an array of shape [1] (one seed).
+        ``qlearn.distributed.apex``'s); ``before``: ``skeleton.update_totals`` at the
+        chunk's start. An evaluation runs the greedy episodes, values the held-out states
+        and closes the skeleton's bookkeeping. Returns the JAX-native loop's metric
+        names, each as an array of shape [1] (one seed).
         """
         book, params = state.book, state.agent.params
         finite = skeleton.all_finite(jnp.asarray(book.loss_sum, jnp.float32), params)
+        training = skeleton.training_metrics(before, book)
         if evaluate:
             eval_seed = self._seeds()[1] + book.evaluations * self.train_config.num_eval_episodes
             returns = jnp.asarray(self.greedy_returns(params, eval_seed, hyperparams),
@@ -374,8 +377,9 @@ class HostTrainer(host_state.HostCheckpoints, interfaces.Trainer):
             state.book = _host_counts(book, int(book.evaluations))
         else:
             metrics = skeleton.skipped_metrics()
-        metrics.update(step=jnp.int32(state.step), evaluated=jnp.bool_(evaluate),
-                       finite=finite, epsilon=jnp.float32(epsilon))
+        metrics.update(training, step=jnp.int32(state.step), evaluated=jnp.bool_(evaluate),
+                       finite=finite, epsilon=jnp.float32(epsilon),
+                       learning_rate=self.agent.learning_rate(state.agent, hyperparams))
         return {k: np.asarray(jax.device_get(v))[None] for k, v in metrics.items()}
 
     # ----- the skeleton's Trainer interface ---------------------------------------------

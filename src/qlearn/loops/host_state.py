@@ -30,7 +30,7 @@ from qlearn.loops.replay_files import ReplayFiles
 # The bookkeeping's host numbers, with the dtypes they are saved in.
 _BOOK_NUMBERS = {"best_eval_return": np.float32, "finished_return_sum": np.float64,
                  "finished_count": np.int64, "loss_sum": np.float32, "loss_count": np.int64,
-                 "evaluations": np.int64}
+                 "abs_td_sum": np.float32, "evaluations": np.int64}
 
 
 @dataclasses.dataclass
@@ -103,7 +103,7 @@ def book_from_tree(template: skeleton.Bookkeeping, tree: dict) -> skeleton.Bookk
         finished_return_sum=float(tree["finished_return_sum"]),
         finished_count=int(tree["finished_count"]),
         loss_sum=np.float32(tree["loss_sum"]), loss_count=int(tree["loss_count"]),
-        evaluations=int(tree["evaluations"]))
+        abs_td_sum=np.float32(tree["abs_td_sum"]), evaluations=int(tree["evaluations"]))
 
 
 def from_tree(template: HostState, tree: dict, buffer=None) -> HostState:

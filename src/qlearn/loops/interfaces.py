@@ -50,7 +50,11 @@ class Agent(Protocol):
         """Greedy actions [B, ...] and their values [B] (the held-out "max-Q")."""
 
     def update(self, state, hyperparams, batch):
-        """One gradient step. Returns (new state, loss)."""
+        """One gradient step. Returns (new state, stats): stats holds the batch's mean
+        "loss" and mean |TD error| "abs_td" (``skeleton.UPDATE_STATS``)."""
+
+    def learning_rate(self, state, hyperparams):
+        """The step size the next gradient step applies (a decaying one's current value)."""
 
     def exploration_parameter(self, hyperparams, step):
         """The exploration rate (epsilon, or a temperature) at ``step`` env steps."""

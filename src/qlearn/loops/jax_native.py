@@ -236,12 +236,11 @@ class JaxNativeTrainer(interfaces.Trainer):
     def _learn(self, hyperparams, state: JaxNativeState) -> JaxNativeState:
         key, learn_key = jax.random.split(state.key)
         updates = self.sizes.updates_per_iteration
-        agent_state, buffer, loss_sum = skeleton.replay_gradient_steps(
+        agent_state, buffer, sums = skeleton.replay_gradient_steps(
             self.agent, state.agent, state.buffer, hyperparams,
-            jax.random.split(learn_key, updates),
-            self._sample, state.step)
+            jax.random.split(learn_key, updates), self._sample, state.step)
         return state.replace(agent=agent_state, key=key, buffer=buffer,
-                             book=skeleton.count_losses(state.book, loss_sum, updates))
+                             book=skeleton.count_losses(state.book, sums, updates))
 
     def _iteration(self, hyperparams, state: JaxNativeState, step_before) -> JaxNativeState:
         """One collection window, its gradient steps and a due target update.
@@ -346,15 +345,19 @@ class JaxNativeTrainer(interfaces.Trainer):
           or any parameter is NaN or infinite.
         """
         start, num_iterations, evaluate = plan
+        before = skeleton.update_totals(state.book)
         state = jax.lax.fori_loop(
             0, num_iterations,
             lambda i, s: self._iteration(hyperparams, s, start + i * self.sizes.iteration_steps),
             state)
         finite = skeleton.all_finite(state.book.loss_sum, state.agent.params)
+        training = skeleton.training_metrics(before, state.book)
         state, metrics = jax.lax.cond(evaluate, self._evaluate_and_reset,
                                       self._skip_evaluation, state, hyperparams)
-        metrics.update(step=state.step, evaluated=jnp.asarray(evaluate), finite=finite,
-                       epsilon=self.agent.exploration_parameter(hyperparams, state.step))
+        metrics.update(training, step=state.step, evaluated=jnp.asarray(evaluate),
+                       finite=finite,
+                       epsilon=self.agent.exploration_parameter(hyperparams, state.step),
+                       learning_rate=self.agent.learning_rate(state.agent, hyperparams))
         return state, metrics
 
     def __call__(self, key, hyperparams=None):

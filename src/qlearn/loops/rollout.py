@@ -50,8 +50,8 @@ def iteration(trainer, hyperparams, state):
     batches = minibatches(shuffle_key, {"obs": flat(data["obs"]), "action": flat(data["action"]),
                                         "target": flat(targets)},
                           c.num_epochs, c.num_minibatches)
-    agent_state, loss_sum = skeleton.gradient_steps(trainer.agent, state.agent, hyperparams,
-                                                    batches, lambda batch: batch)
+    agent_state, sums = skeleton.gradient_steps(trainer.agent, state.agent, hyperparams,
+                                                batches, lambda batch: batch)
     return state.replace(agent=agent_state, key=key,
-                         book=skeleton.count_losses(state.book, loss_sum,
+                         book=skeleton.count_losses(state.book, sums,
                                                     trainer.sizes.updates_per_iteration))

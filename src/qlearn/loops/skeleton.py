@@ -212,14 +212,14 @@ def gradient_steps(agent, agent_state, hyperparams, inputs, make_batch: Callable
       max_unrolled: up to this many updates are traced one after another instead of
         scanned (XLA on CPU copies a replay buffer into any loop that reads it).
     Returns:
-      (agent state, sum of the U losses).
+      (agent state, the sums over the U updates of their stats, ``UPDATE_STATS``).
     """
     def one(carry, entry):
-        state, loss_sum = carry
-        state, loss = agent.update(state, hyperparams, make_batch(entry))
-        return (state, loss_sum + loss), None
+        state, sums = carry
+        state, stats = agent.update(state, hyperparams, make_batch(entry))
+        return (state, add_stats(sums, stats)), None
 
-    carry = (agent_state, jnp.zeros((), jnp.float32))
+    carry = (agent_state, zero_stats())
     count = jax.tree_util.tree_leaves(inputs)[0].shape[0]
     if count <= max_unrolled:
         for i in range(count):
@@ -239,30 +239,46 @@ def replay_gradient_steps(agent, agent_state, buffer, hyperparams, keys, sample:
       sample: (buffer, key, beta) -> a batch (beta None for a uniform buffer).
       max_unrolled: as ``gradient_steps``.
     Returns:
-      (agent state, buffer, sum of the U losses); only the priorities of the buffer change.
+      (agent state, buffer, the sums of the U updates' stats); only the priorities of
+      the buffer change.
     """
     if not prioritized.is_prioritized(buffer):
-        agent_state, loss_sum = gradient_steps(agent, agent_state, hyperparams, keys,
-                                               lambda k: sample(buffer, k, None), max_unrolled)
-        return agent_state, buffer, loss_sum
+        agent_state, sums = gradient_steps(agent, agent_state, hyperparams, keys,
+                                           lambda k: sample(buffer, k, None), max_unrolled)
+        return agent_state, buffer, sums
     beta = agent.importance_exponent(hyperparams, step)
 
     def one(carry, key):
-        state, tree, max_priority, loss_sum = carry
+        state, tree, max_priority, sums = carry
         current = buffer.replace(tree=tree, max_priority=max_priority)
         batch = sample(current, key, beta)
-        state, loss, priorities = agent.update_with_priorities(state, hyperparams, batch)
+        state, stats, priorities = agent.update_with_priorities(state, hyperparams, batch)
         current = prioritized.update_priorities(current, batch.indices, priorities)
-        return (state, current.tree, current.max_priority, loss_sum + loss), None
+        return (state, current.tree, current.max_priority, add_stats(sums, stats)), None
 
-    carry = (agent_state, buffer.tree, buffer.max_priority, jnp.zeros((), jnp.float32))
+    carry = (agent_state, buffer.tree, buffer.max_priority, zero_stats())
     if keys.shape[0] <= max_unrolled:
         for i in range(keys.shape[0]):
             carry, _ = one(carry, keys[i])
     else:
         carry, _ = jax.lax.scan(one, carry, keys)
-    agent_state, tree, max_priority, loss_sum = carry
-    return agent_state, buffer.replace(tree=tree, max_priority=max_priority), loss_sum
+    agent_state, tree, max_priority, sums = carry
+    return agent_state, buffer.replace(tree=tree, max_priority=max_priority), sums
+
+
+# ----- what a gradient step reports -------------------------------------------------------
+# Every agent's update returns these (means over its batch); the loops sum them.
+UPDATE_STATS = ("loss", "abs_td")
+
+
+def zero_stats() -> dict:
+    """The sums of no update's stats."""
+    return {name: jnp.zeros((), jnp.float32) for name in UPDATE_STATS}
+
+
+def add_stats(sums: dict, stats: dict) -> dict:
+    """``sums`` plus one update's ``stats``."""
+    return {name: sums[name] + stats[name] for name in UPDATE_STATS}
 
 
 # ----- what is kept between evaluations ---------------------------------------------------
@@ -280,6 +296,7 @@ class Bookkeeping:
         the last evaluation.
       finished_count: how many training episodes finished since the last evaluation.
       loss_sum: sum of the gradient steps' losses since the last evaluation.
+      abs_td_sum: sum of their mean |TD errors|.
       loss_count: gradient steps since the last evaluation.
       evaluations: evaluations so far.
     """
@@ -291,6 +308,7 @@ class Bookkeeping:
     finished_count: Any
     loss_sum: Any
     loss_count: Any
+    abs_td_sum: Any
     evaluations: Any
 
 
@@ -300,7 +318,7 @@ def new_bookkeeping(params, heldout_obs) -> Bookkeeping:
     return Bookkeeping(heldout_obs=heldout_obs, best_params=params,
                        best_eval_return=jnp.float32(-jnp.inf), finished_return_sum=zero,
                        finished_count=zero, loss_sum=zero, loss_count=zero,
-                       evaluations=jnp.zeros((), jnp.int32))
+                       abs_td_sum=zero, evaluations=jnp.zeros((), jnp.int32))
 
 
 def count_episodes(book: Bookkeeping, return_sum, count) -> Bookkeeping:
@@ -309,10 +327,28 @@ def count_episodes(book: Bookkeeping, return_sum, count) -> Bookkeeping:
                         finished_count=book.finished_count + count)
 
 
-def count_losses(book: Bookkeeping, loss_sum, count) -> Bookkeeping:
-    """Add the summed loss of ``count`` gradient steps."""
-    return book.replace(loss_sum=book.loss_sum + loss_sum,
+def count_losses(book: Bookkeeping, sums: dict, count) -> Bookkeeping:
+    """Add the summed stats (``UPDATE_STATS``) of ``count`` gradient steps."""
+    return book.replace(loss_sum=book.loss_sum + sums["loss"],
+                        abs_td_sum=book.abs_td_sum + sums["abs_td"],
                         loss_count=book.loss_count + count)
+
+
+def update_totals(book: Bookkeeping) -> tuple:
+    """What ``training_metrics`` measures a chunk from: the sums so far."""
+    return book.loss_sum, book.abs_td_sum, book.loss_count
+
+
+def training_metrics(before: tuple, book: Bookkeeping) -> dict:
+    """The gradient steps of one chunk, from ``update_totals`` at its start and the
+    bookkeeping at its end (before an evaluation resets it): "train_loss" and
+    "train_abs_td" (their means, NaN without updates) and "updates" (how many)."""
+    loss, abs_td, count = (jnp.asarray(after, jnp.float32) - jnp.asarray(start, jnp.float32)
+                           for start, after in zip(before, update_totals(book)))
+    some = count > 0
+    return {"train_loss": jnp.where(some, loss / jnp.maximum(count, 1), jnp.nan),
+            "train_abs_td": jnp.where(some, abs_td / jnp.maximum(count, 1), jnp.nan),
+            "updates": count}
 
 
 def close_evaluation(book: Bookkeeping, params, returns, heldout_q):
@@ -350,7 +386,7 @@ def close_evaluation(book: Bookkeeping, params, returns, heldout_q):
     book = book.replace(best_params=best_params,
                         best_eval_return=jnp.where(improved, mean, book.best_eval_return),
                         finished_return_sum=zero, finished_count=zero, loss_sum=zero,
-                        loss_count=zero, evaluations=book.evaluations + 1)
+                        loss_count=zero, abs_td_sum=zero, evaluations=book.evaluations + 1)
     return book, metrics
 
 
