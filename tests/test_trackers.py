@@ -88,10 +88,11 @@ class Recorder(trackers.Tracker):
     name = "recorder"
 
     def __init__(self):
-        self.config, self.training, self.evaluations, self.closed = None, [], [], False
+        self.config, self.run_dir, self.training, self.evaluations = None, None, [], []
+        self.closed = False
 
     def start(self, config, run_dir, previous):
-        self.config = config
+        self.config, self.run_dir = config, run_dir
 
     def log_training(self, rows):
         self.training.extend(rows)
@@ -101,6 +102,9 @@ class Recorder(trackers.Tracker):
 
     def close(self):
         self.closed = True
+        if self.run_dir is not None:  # what it saw, for a test that cannot reach it
+            counts = {"training": len(self.training), "evaluations": len(self.evaluations)}
+            (Path(self.run_dir) / "recorded.json").write_text(json.dumps(counts))
 
 
 def _check_training_rows(rows, evaluations, learning_starts):
@@ -192,6 +196,17 @@ def test_the_cli_refuses_a_bad_tracker_in_one_line(run_cli, tmp_path):
     code, _, err = run_cli(["train", "--track", "tensorbored", "--out", tmp_path / "run"])
     assert code == 2 and len(err.strip().splitlines()) == 1
     assert "--track='tensorbored'" in err and not (tmp_path / "run").exists()
+
+
+@pytest.mark.edge
+def test_the_cli_takes_a_tracker_by_its_import_path(run_cli, tmp_path):
+    code, _, err = run_cli(["train", "--total-steps", "600", "--eval-period", "300",
+                            "--learning-starts", "200", "--no-progress", "--no-tensorboard",
+                            "--track", "tests.test_trackers:Recorder", "--out", tmp_path / "run"])
+    assert code == 0, err
+    recorded = json.loads((tmp_path / "run" / "recorded.json").read_text())
+    assert recorded["evaluations"] == 2 and recorded["training"] > 0
+    assert not (tmp_path / "run" / "tb").exists()
 
 
 # ----- W&B and MLflow, offline, read back ------------------------------------------------
