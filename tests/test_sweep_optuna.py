@@ -39,8 +39,9 @@ def test_bad_optuna_specs_are_one_line(change, message):
 
 
 @pytest.mark.unit
-def test_optuna_runs_on_the_local_backend_only(tmp_path):
-    with pytest.raises(ConfigError, match="search: optuna runs its trials one after another"):
+def test_optuna_runs_on_the_local_and_ray_backends_only(tmp_path):
+    with pytest.raises(ConfigError, match="search: optuna asks for its trials as others end: "
+                                          "backend local or ray"):
         sweep_run.run_sweep(SPEC, tmp_path / "s", backend="vmap")
     assert not (tmp_path / "s").exists()
 
@@ -96,3 +97,58 @@ def test_the_pruner_is_told_the_objective_so_far():
             {"step": 600, "seed": 1, "eval_return_mean": 50.0}]
     assert sweep_optuna.so_far(rows, "final_return") == 40.0
     assert sweep_optuna.so_far(rows, "auc_return") == 27.5
+
+
+@pytest.fixture(scope="module")
+def ray_instance():
+    # a new interpreter's Ray (ray_runtime.connect), as tests/test_sweep.py's
+    ray = pytest.importorskip("ray")
+    from qlearn.distributed import ray_runtime
+
+    assert ray_runtime.connect("test", "ray_instance", num_cpus=2, log_to_driver=False)
+    yield ray
+    ray_runtime.shutdown()
+
+
+@pytest.mark.slow
+def test_a_trial_on_ray_waits_for_the_verdict_and_stops_where_it_is_told(ray_instance):
+    from qlearn.distributed import ray_sweep
+    from qlearn.experiment.configs import make_configs
+    from qlearn.experiment.driver import run_trial
+
+    agent_config, train_config = make_configs(env="CartPole-v1", **SPEC["base"])
+    seen, done = [], {}
+
+    def judge(name, event):  # stop at the second evaluation, whatever the timing
+        step = int(event[1][-1]["step"])
+        seen.append(step)
+        return "told to stop" if len(seen) == 2 else ""
+
+    ray_sweep.run([("t", agent_config, train_config, None)], run_trial,
+                  lambda name, event: None, lambda name, outcome: done.update({name: outcome}),
+                  judge=judge)
+    result = done["t"]
+    assert result.stopped_early == "told to stop"
+    assert [r["step"] for r in result.metrics] == seen and len(seen) == 2
+
+
+@pytest.mark.slow
+def test_an_optuna_search_on_ray_runs_its_trials_against_one_study(ray_instance, tmp_path):
+    out = tmp_path / "search"
+    result = sweep_run.run_sweep(SPEC, out, backend="ray", tensorboard=False)
+    study = optuna.load_study(study_name="qlearn-sweep", storage=f"sqlite:///{out}/study.db")
+    assert len(study.trials) == 4 and all(t.state.is_finished() for t in study.trials)
+    assert len(result.table) + len(result.failed) == 4 and not result.failed
+    pruned = {t.number for t in study.trials if t.state.name == "PRUNED"}
+    marked = [e for e in result.table if e["configuration"].endswith("(pruned)")]
+    assert len(marked) == len(pruned)
+    for entry in result.table:  # each trial's folder holds its whole run
+        rows = json.loads((out / entry["folder"] / "config.json").read_text())
+        assert rows["agent"]["hidden_sizes"] == [16]
+        assert (out / entry["folder"] / "checkpoints" / "final.msgpack").exists()
+    # a larger num_trials goes on with the same study
+    more = sweep_run.run_sweep({**SPEC, "num_trials": 5}, out, backend="ray",
+                               tensorboard=False)
+    assert len(optuna.load_study(study_name="qlearn-sweep",
+                                 storage=f"sqlite:///{out}/study.db").trials) == 5
+    assert len(more.table) + len(more.failed) == 5

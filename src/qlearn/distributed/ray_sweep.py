@@ -17,6 +17,12 @@ How a trial runs (``run``):
   interrupted), else from the checkpoint the driver found on disk (a re-run of an
   interrupted sweep), else from the start. The relay lives as long as the sweep's
   driver; on a cluster it holds one checkpoint per running trial in memory.
+- A search that decides while trials run (Optuna's pruner: ``judge``) gets every
+  evaluation on the driver; the task waits at each evaluation for the driver's verdict
+  (kept by the relay under the trial and env step, so a retried task finds it) and ends
+  cleanly when told to stop. A trial's course then depends only on its own values and
+  the verdicts, never on how fast the driver answers. New trials can be added as others
+  end (``more``), up to as many at once as the cluster's CPUs allow.
 """
 
 from __future__ import annotations
@@ -27,7 +33,9 @@ import time
 from typing import Callable
 
 from qlearn.distributed import ray_runtime
-from qlearn.errors import TrainingDiverged
+from qlearn.errors import StopTraining, TrainingDiverged
+
+_VERDICT_POLL_S = 0.05  # how often a task waiting for a verdict asks the relay
 
 
 def require():
@@ -35,7 +43,8 @@ def require():
     return ray_runtime.require("backend", "ray")
 
 
-def _trial_task(trial_fn, name, agent_config, train_config, checkpoint_data, relay, setup):
+def _trial_task(trial_fn, name, agent_config, train_config, checkpoint_data, relay, setup,
+                judged=False):
     """One trial on a Ray worker (see the module docstring)."""
     ray = require()
 
@@ -49,6 +58,12 @@ def _trial_task(trial_fn, name, agent_config, train_config, checkpoint_data, rel
         ray.get(relay.put.remote(name, event))
         if crash and event[0] == "checkpoint":
             os._exit(1)  # test hook: this worker dies once, after its first checkpoint
+        if judged and event[0] == "rows":
+            step = int(event[1][-1]["step"])
+            while (reason := ray.get(relay.verdict.remote(name, step))) is None:
+                time.sleep(_VERDICT_POLL_S)
+            if reason:
+                raise StopTraining(reason)
 
     try:
         return trial_fn(agent_config, train_config,
@@ -69,6 +84,13 @@ def _relay_class():
             self.events = []
             self.newest = {}
             self.crash = set(crash_once)
+            self.verdicts = {}
+
+        def judge(self, name, step, reason):
+            self.verdicts[(name, step)] = reason
+
+        def verdict(self, name, step):
+            return self.verdicts.get((name, step))
 
         def put(self, name, event):
             self.events.append((name, event))
@@ -94,7 +116,8 @@ def _relay_class():
 def run(jobs, trial_fn: Callable, on_event: Callable, on_done: Callable, *,
         address: str | None = None, num_cpus: float = 1.0, num_gpus: float = 0.0,
         max_retries: int = 3, crash_once=(), setup: Callable | None = None,
-        poll_s: float = 0.5) -> None:
+        poll_s: float = 0.5, more: Callable | None = None,
+        judge: Callable | None = None) -> None:
     """Run every job as a Ray task; events and results come back to the caller.
 
     Args:
@@ -112,6 +135,12 @@ def run(jobs, trial_fn: Callable, on_event: Callable, on_done: Callable, *,
         compilation cache folder, on a local instance or a shared file system).
       crash_once: names of trials whose worker exits once after its first checkpoint
         (a test of the retry path).
+      more(free): more jobs to start, at most ``free`` (the tasks the cluster's CPUs
+        allow beside those running), asked at the start and after each trial ends; []
+        when there are none for now, and the sweep ends once none run.
+      judge(name, event): called on the driver after ``on_event`` with each "rows"
+        event; a non-empty string stops that trial at this evaluation (its reason),
+        "" lets it go on. The task waits for it.
     """
     ray = require()
     started = ray_runtime.connect("backend", "ray", address)
@@ -120,16 +149,27 @@ def run(jobs, trial_fn: Callable, on_event: Callable, on_done: Callable, *,
         task = ray.remote(_trial_task).options(
             num_cpus=num_cpus, num_gpus=num_gpus, max_retries=max_retries,
             retry_exceptions=True)
-        refs = {task.remote(trial_fn, name, agent_config, train_config, data, relay, setup):
-                name
-                for name, agent_config, train_config, data in jobs}
-        pending = list(refs)
+        refs = {}
+
+        def start(new_jobs):
+            for name, agent_config, train_config, data in new_jobs:
+                refs[task.remote(trial_fn, name, agent_config, train_config, data, relay,
+                                 setup, judge is not None)] = name
+            return [ref for ref in refs if ref not in finished]
+
+        finished: set = set()
+        slots = max(1, int(ray.cluster_resources().get("CPU", 1) // max(num_cpus, 1e-9)))
+        pending = start(list(jobs) + (more(max(0, slots - len(jobs))) if more else []))
         try:
             while pending:
                 done, pending = ray.wait(pending, num_returns=1, timeout=poll_s)
                 for name, event in ray.get(relay.drain.remote()):
                     on_event(name, event)
+                    if judge is not None and event[0] == "rows":
+                        relay.judge.remote(name, int(event[1][-1]["step"]),
+                                           judge(name, event) or "")
                 for ref in done:
+                    finished.add(ref)
                     try:
                         outcome = ray.get(ref)
                     except ray.exceptions.RayError as error:
@@ -137,6 +177,8 @@ def run(jobs, trial_fn: Callable, on_event: Callable, on_done: Callable, *,
                         outcome = f"{type(error).__name__} after {max_retries} retries: " \
                                   f"{lines[-1] if lines else ''}"
                     on_done(refs[ref], outcome)
+                if done and more is not None:
+                    pending = start(more(max(0, slots - len(pending))))
         except BaseException:
             for ref in pending:
                 ray.cancel(ref, force=True)

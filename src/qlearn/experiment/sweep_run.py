@@ -9,26 +9,23 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import functools
 import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-import jax
 import numpy as np
 
-from qlearn.agents.registry import algo_name, config_class
+from qlearn.agents.registry import config_class
 from qlearn.errors import ConfigError, TrainingDiverged, is_int, is_number, require
-from qlearn.experiment import checkpoint, sweep as sweeps, sweep_vmap
-from qlearn.experiment.compile_cache import enable_compilation_cache
+from qlearn.experiment import sweep as sweeps, sweep_vmap
 from qlearn.experiment.configs import make_configs
 from qlearn.experiment.driver import checkpoint_files, hold_run_folder, newest_intact, \
-    run_trial, write_run_checkpoint
+    run_trial
 from qlearn.experiment.progress import ProgressBar
-from qlearn.experiment.results import TrainResult, unfinished, write_final
-from qlearn.experiment.run_folder import RunWriter, check_output_path, config_dict, \
-    read_metrics, write_atomic
+from qlearn.experiment.results import TrainResult, unfinished
+from qlearn.experiment.run_folder import check_output_path, read_metrics, write_atomic
+from qlearn.experiment.sweep_trials import TrialFolder, intact_bytes, worker_setup
 
 
 @dataclass
@@ -52,54 +49,6 @@ class SweepResult:
     failed: dict[str, str]
     out: Path
     starts: dict[str, list[int]] = dataclasses.field(default_factory=dict)
-
-
-class _TrialFolder:
-    """A trial's run folder, written by the driver from the trial's events
-    (``run_trial``) and final result; its lock is held (on ``locks``, an ExitStack the
-    sweep closes) from the trial's first event on."""
-
-    def __init__(self, run_dir: Path, agent_config, train_config, tensorboard: bool,
-                 locks: contextlib.ExitStack):
-        self.run_dir = run_dir
-        self.locks = locks
-        self.locked = False
-        self.config = config_dict(algo_name(agent_config), agent_config, train_config)
-        self.keep = train_config.keep_checkpoints
-        self.tensorboard = tensorboard
-        self.writer = None
-        self.step = 0
-
-    def apply(self, event: tuple) -> None:
-        kind = event[0]
-        if not self.locked:
-            self.locks.enter_context(hold_run_folder(self.run_dir))
-            self.locked = True
-        if kind == "start":  # (again, after a retry: the rows of its checkpoint)
-            self.close()
-            self.writer = RunWriter(self.run_dir, self.config, self.tensorboard, event[1])
-            self.step = int(event[2])
-        elif kind == "rows":
-            self.writer.append(event[1])
-            self.step = int(event[1][-1]["step"])
-        elif kind == "checkpoint":
-            write_run_checkpoint(self.run_dir, event[1], event[2], self.keep)
-
-    def finish(self, result: TrainResult) -> None:
-        self.close()
-        write_final(self.run_dir, dataclasses.replace(result, run_dir=self.run_dir))
-
-    def close(self) -> None:
-        if self.writer is not None:
-            self.writer.close()
-            self.writer = None
-
-
-def _worker_setup():
-    """What a Ray worker runs before a trial: the driver's JAX compilation cache folder,
-    if it uses one (a path of the worker's machine; harmless where it does not exist)."""
-    path = jax.config.jax_compilation_cache_dir
-    return functools.partial(enable_compilation_cache, path) if path else None
 
 
 def _run_local(jobs, on_event, on_done) -> None:
@@ -168,7 +117,12 @@ def run_sweep(spec, out: str | Path, *, backend: str | None = None,
     require(max_retries is None or (is_int(max_retries) and max_retries >= 0), "max_retries",
             max_retries, "must be an integer >= 0")
     if spec.search == "optuna":
-        return _run_optuna(spec, out, backend, progress, tensorboard)
+        ray_options = dict(address=ray_address, num_cpus=spec.num_cpus if num_cpus_per_trial
+                           is None else num_cpus_per_trial,
+                           num_gpus=spec.num_gpus if num_gpus_per_trial is None
+                           else num_gpus_per_trial,
+                           max_retries=spec.max_retries if max_retries is None else max_retries)
+        return _run_optuna(spec, out, backend, progress, tensorboard, ray_options)
     trials = sweeps.expand(spec)
     configs = {trial.label: _trial_configs(spec, trial.overrides) for trial in trials}
     if backend == "vmap" and (problem := sweep_vmap.loop_problem(configs)):
@@ -201,67 +155,121 @@ def _trial_configs(spec, overrides: dict):
         raise sweeps.SpecError(spec.source, field, error.value, error.allowed) from None
 
 
-def _run_optuna(spec, out, backend, progress, tensorboard) -> SweepResult:
+def _run_optuna(spec, out, backend, progress, tensorboard, ray_options) -> SweepResult:
     """``run_sweep`` of an Optuna search (``qlearn.experiment.sweep_optuna``): its trials
-    one after another in this process, each in its run folder as a local trial."""
+    one after another in this process, or as Ray tasks (``_optuna_on_ray``), each in its
+    run folder as a grid's trial."""
     from qlearn.experiment import sweep_optuna
 
-    if backend != "local":
-        raise sweeps.SpecError(spec.source, "backend", backend, "search: optuna runs its "
-                               "trials one after another in this process (backend local)")
+    if backend not in ("local", "ray"):
+        raise sweeps.SpecError(spec.source, "backend", backend, "search: optuna asks for its "
+                               "trials as others end: backend local or ray")
     sweep_optuna.require_optuna()
     _, first_train = _trial_configs(spec, sweep_optuna.first_values(spec))
     out = check_output_path(out)
     total = spec.num_trials * first_train.total_steps
     bar = ProgressBar(total, value_label="last eval") if progress else None
     steps: dict[str, int] = {}
+    folders, rows_of = {}, {}
+
+    def open_trial(item, agent_config, train_config):
+        """The trial's folder, and the checkpoint bytes it resumes from; None when it
+        ended before the study was told (its result read back)."""
+        run_dir = out / "runs" / item.folder
+        if not unfinished(run_dir):
+            return None
+        found = newest_intact(reversed(checkpoint_files(run_dir)), intact_bytes)
+        folders[item.folder] = TrialFolder(run_dir, agent_config, train_config, tensorboard,
+                                            locks)
+        rows_of[item.folder] = []
+        return found[1] if found else None
+
+    def on_event(name, event):
+        folders[name].apply(event)
+        if event[0] in ("start", "rows"):
+            rows_of[name] = list(event[1]) if event[0] == "start" else \
+                rows_of[name] + list(event[1])
+            steps[name] = folders[name].step
+            if bar is not None and rows_of[name]:
+                bar.update(min(sum(steps.values()), total),
+                           sweep_optuna.so_far(rows_of[name], "final_return"))
 
     def train_one(item, agent_config, train_config, report):
-        run_dir = out / "runs" / item.folder
-        if not unfinished(run_dir):  # ended before the study was told
-            return TrainResult(agent_config, train_config, read_metrics(run_dir), None, None)
-        found = newest_intact(reversed(checkpoint_files(run_dir)), _intact_bytes)
-        folder = _TrialFolder(run_dir, agent_config, train_config, tensorboard, locks)
-        rows: list[dict] = []
+        if (data := open_trial(item, agent_config, train_config)) is None and \
+                item.folder not in folders:
+            return TrainResult(agent_config, train_config,
+                               read_metrics(out / "runs" / item.folder), None, None)
 
-        def on_event(event):
-            folder.apply(event)
-            if event[0] in ("start", "rows"):
-                rows.extend(event[1])
-                steps[item.label] = folder.step
-                if bar is not None and rows:
-                    bar.update(min(sum(steps.values()), total),
-                               sweep_optuna.so_far(rows, "final_return"))
+        def emit(event):
+            on_event(item.folder, event)
             if event[0] == "rows":
-                report(rows)
+                report(rows_of[item.folder])
 
         try:
-            result = run_trial(agent_config, train_config, found[1] if found else None,
-                               on_event)
+            result = run_trial(agent_config, train_config, data, emit)
         except TrainingDiverged as error:
             return str(error)
         finally:
-            folder.close()
-        folder.finish(result)
+            folders[item.folder].close()
+        folders.pop(item.folder).finish(result)
         return result
 
     with hold_run_folder(out), contextlib.ExitStack() as locks:
         sweeps.check_folder(out, spec, [])
         write_atomic(out / "sweep.json", json.dumps(sweeps.record(spec, []), indent=2).encode())
         with bar or contextlib.nullcontext():
-            trials, runs, failed, pruned = sweep_optuna.run(
-                spec, out, lambda overrides: _trial_configs(spec, overrides), train_one,
-                first_train.total_steps)
+            if backend == "ray":
+                search = sweep_optuna.Search(spec, out, first_train.total_steps)
+                _optuna_on_ray(spec, search, open_trial, on_event, folders, rows_of,
+                               ray_options)
+                trials, runs, failed, pruned = search.results()
+            else:
+                trials, runs, failed, pruned = sweep_optuna.run(
+                    spec, out, lambda overrides: _trial_configs(spec, overrides), train_one,
+                    first_train.total_steps)
         table = write_results(out, spec, trials, runs, frozenset(pruned))[0] \
             if runs else []
     return SweepResult(table, runs, failed, out, {})
 
 
-def _intact_bytes(path: Path) -> bytes:
-    """A checkpoint file's bytes, its checksum verified (CorruptFileError otherwise)."""
-    data = path.read_bytes()
-    checkpoint.verify(path, data)
-    return data
+def _optuna_on_ray(spec, search, open_trial, on_event, folders, rows_of, ray_options):
+    """An Optuna search's trials as Ray tasks, as many at once as the cluster's CPUs
+    allow; each evaluation goes to the pruner on this process, and the trial waits for
+    its verdict (``ray_sweep.run``'s ``judge``)."""
+    from qlearn.distributed import ray_sweep
+
+    items = {}
+
+    def more(free):
+        jobs = []
+        while len(jobs) < free and (found := search.next()) is not None:
+            item, overrides = found
+            agent_config, train_config = _trial_configs(spec, overrides)
+            data = open_trial(item, agent_config, train_config)
+            if item.folder not in folders:  # ended before the study was told
+                search.finish(item, TrainResult(agent_config, train_config, read_metrics(
+                    search.out / "runs" / item.folder), None, None))
+                continue
+            items[item.folder] = item
+            jobs.append((item.folder, agent_config, train_config, data))
+        return jobs
+
+    def judge(name, event):
+        rows = rows_of[name]
+        return f"pruned by Optuna at step {int(rows[-1]['step'])}" \
+            if search.report(items[name], rows) else ""
+
+    def on_done(name, outcome):
+        folder = folders.pop(name)
+        folder.close() if isinstance(outcome, str) else folder.finish(outcome)
+        search.finish(items[name], outcome)
+
+    try:
+        ray_sweep.run([], run_trial, on_event, on_done, setup=worker_setup(), more=more,
+                      judge=judge, **ray_options)
+    finally:
+        for folder in folders.values():
+            folder.close()
 
 
 def _run_trials(spec, trials, configs, out, backend, ray_address, num_cpus_per_trial,
@@ -281,9 +289,9 @@ def _run_trials(spec, trials, configs, out, backend, ray_address, num_cpus_per_t
             runs[trial.label] = read_metrics(run_dir)
             steps[trial.folder] = train_config.total_steps
             continue
-        found = newest_intact(reversed(checkpoint_files(run_dir)), _intact_bytes)
+        found = newest_intact(reversed(checkpoint_files(run_dir)), intact_bytes)
         data = found[1] if found else None
-        folders[trial.folder] = _TrialFolder(run_dir, agent_config, train_config, tensorboard,
+        folders[trial.folder] = TrialFolder(run_dir, agent_config, train_config, tensorboard,
                                              locks)
         jobs.append((trial.folder, agent_config, train_config, data))
     total = sum(configs[t.label][1].total_steps for t in trials)
@@ -315,7 +323,7 @@ def _run_trials(spec, trials, configs, out, backend, ray_address, num_cpus_per_t
                     num_cpus=spec.num_cpus if num_cpus_per_trial is None else num_cpus_per_trial,
                     num_gpus=spec.num_gpus if num_gpus_per_trial is None else num_gpus_per_trial,
                     max_retries=spec.max_retries if max_retries is None else max_retries,
-                    crash_once=_crash_once, setup=_worker_setup())
+                    crash_once=_crash_once, setup=worker_setup())
             else:
                 _run_local(jobs, on_event, on_done)
     finally:
