@@ -273,19 +273,23 @@ class RunWriter:
                                                          None if last is None else last + 1))
         previous = tracking.read_state(self.run_dir) if rows is not None else {}
         self.fanout = tracking.Fanout(chosen, config, self.run_dir, previous)
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        write_config(self.run_dir, config)
-        if self.fanout.state != previous:
-            write_atomic(self.run_dir / tracking.STATE_FILE,
-                         json.dumps(self.fanout.state, indent=1).encode())
         self.metrics_path = self.run_dir / "metrics.csv"
-        _write_csv(self.metrics_path, self.columns, rows or [])
         self.training_path = self.run_dir / "training.csv"
         self.training_columns = tracking.TRAINING_COLUMNS
-        kept = [] if last is None else [r for r in _read_rows(self.training_path)
-                                        if r["step"] <= last]
-        if kept or self.training_path.exists():
-            _write_csv(self.training_path, self.training_columns, kept)
+        try:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            write_config(self.run_dir, config)
+            if self.fanout.state != previous:
+                write_atomic(self.run_dir / tracking.STATE_FILE,
+                             json.dumps(self.fanout.state, indent=1).encode())
+            _write_csv(self.metrics_path, self.columns, rows or [])
+            kept = [] if last is None else [r for r in _read_rows(self.training_path)
+                                            if r["step"] <= last]
+            if kept or self.training_path.exists():
+                _write_csv(self.training_path, self.training_columns, kept)
+        except BaseException:
+            self.fanout.close()
+            raise
 
     def append(self, rows: list[dict]) -> None:
         """Append an evaluation's rows to metrics.csv (flushed) and to the trackers."""

@@ -49,10 +49,11 @@ class Tracker:
     returned when this run last ran (None the first time); it returns what it needs to
     find its run again (JSON data) or None. ``log_training`` gets each chunk's rows
     (``TRAINING_COLUMNS``, one per seed), ``log_evaluation`` each evaluation's (metrics.csv's
-    columns); every row holds the env step it was measured at ("step").
+    columns); every row holds the env step it was measured at ("step"). ``name`` keys
+    what ``start`` returned in RUN/trackers.json (default: the class's name).
     """
 
-    name = "tracker"
+    name = ""
 
     def start(self, config: dict, run_dir: Path | None, previous):
         return None
@@ -75,13 +76,16 @@ def resolve(track) -> list[Tracker]:
         return []
     entries = [track] if isinstance(track, (str, Tracker)) or not _is_sequence(track) \
         else list(track)
-    found = []
-    for entry in entries:
-        tracker = _one(entry)
-        if tracker.name in {t.name for t in found}:
+    named = [entry for entry in entries if isinstance(entry, str)]
+    for entry in named:
+        if named.count(entry) > 1:
             raise ConfigError("track", entry, "is given twice")
-        found.append(tracker)
-    return found
+    return [_one(entry) for entry in entries]
+
+
+def name_of(tracker) -> str:
+    """The name a tracker's state is kept under in RUN/trackers.json."""
+    return getattr(tracker, "name", None) or type(tracker).__name__
 
 
 def _is_sequence(value) -> bool:
@@ -121,7 +125,7 @@ class Fanout:
         self.state = dict(previous)
         try:
             for tracker in trackers:
-                name = getattr(tracker, "name", type(tracker).__name__)
+                name = name_of(tracker)
                 start = getattr(tracker, "start", None)
                 kept = start(config, run_dir, previous.get(name)) if start else None
                 self.trackers.append(tracker)
