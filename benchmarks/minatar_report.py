@@ -80,7 +80,13 @@ def figure(game: str, found: dict, path: Path, algos) -> Path:
         steps = np.array([point[0] for point in item["curves"][0][:n]])
         values = np.array([[point[1] for point in c[:n]] for c in item["curves"]], float)
         color = f"C{list(algos).index(algo) % 10}"
-        ax.plot(steps, values.mean(0), color=color, label=f"{algo} ({len(values)} seeds)")
+        label = f"{algo} ({len(values)} seeds)"
+        if n == 1:  # a final return only (a peer whose script keeps no curve): min, mean, max
+            mean = values.mean(0)
+            ax.errorbar(steps, mean, yerr=[mean - values.min(0), values.max(0) - mean],
+                        color=color, fmt="o", capsize=4, label=f"{label}, final only")
+            continue
+        ax.plot(steps, values.mean(0), color=color, label=label)
         ax.fill_between(steps, values.min(0), values.max(0), color=color, alpha=0.2,
                         linewidth=0)
     episodes = {item["header"]["settings"]["num_eval_episodes"] for item in found.values()}
@@ -136,7 +142,12 @@ def markdown(summary: dict, algos, figure_paths: dict, doc: Path) -> str:
            "(`qlearn.diagnostics.statistics`). Wall seconds are one job's process, "
            "imports and compiling included, summed over resumes. Reproduce with "
            "`python benchmarks/minatar_suite.py` (the jobs without a result file), then "
-           "`python benchmarks/minatar_suite.py --report`.", ""]
+           "`python benchmarks/minatar_suite.py --report`. The purejaxql rows are their "
+           "`pqn_minatar.py` with its own MinAtar config (the one qlearn's `pqn-minatar` "
+           "preset copies), 3 vmapped seeds at the same budget, run unmodified by "
+           "`python benchmarks/pqn_minatar.py --suite`; their script keeps no curve, so "
+           "their final return is the greedy return (32 episodes) of each seed's saved "
+           "parameters.", ""]
     for game, found in summary["games"].items():
         out += [f"## {game}", "", *game_table(found, algos), ""]
         if game in figure_paths:

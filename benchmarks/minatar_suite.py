@@ -51,6 +51,9 @@ ALGOS = {
     "qr_dqn": dict(algo="qr_dqn", preset="qr-dqn-minatar"),
     "iqn": dict(algo="iqn", preset="iqn-minatar"),
 }
+# other libraries' rows of the same tables (their result files are written by their own
+# benchmark: purejaxql's pqn_minatar.py at this budget, ``pqn_minatar.py --suite``)
+PEERS = ("purejaxql",)
 TOTAL_STEPS = 1_000_000
 SEEDS = 3
 EVAL_PERIOD = 50_000
@@ -265,7 +268,7 @@ def write_report(results_dir: Path = RESULTS, doc: Path = DOC,
                  figures: Path = FIGURES) -> dict:
     """docs/results/minatar.md and one figure per game from the result files; returns
     the summary (``minatar_report.summarise``)."""
-    return minatar_report.write(results_dir, doc, figures, GAMES, list(ALGOS),
+    return minatar_report.write(results_dir, doc, figures, GAMES, [*ALGOS, *PEERS],
                                 reference="dqn")
 
 

@@ -22,6 +22,16 @@ Both run purejaxql's update count: steps // (128 x 32) updates (5M -> 1,220 upda
 
     python benchmarks/pqn_minatar.py --peer-dir /tmp/peers/purejaxql \\
         --peer-python /tmp/peer-venv/bin/python --steps 5000000
+
+For the MinAtar suite (``minatar_suite.py``) the peer alone, at the suite's budget and
+seeds: ``--suite`` runs purejaxql with ``NUM_SEEDS=3`` (vmapped, as their script does) at
+1M env steps on each game without a result file and writes
+``benchmarks/results/minatar/<game>__purejaxql.jsonl`` in the suite's format; each
+seed's final return is the greedy return (32 episodes) of its saved parameters, its
+curve that one point (their script keeps its test returns in memory only). The suite's
+qlearn PQN job is the other side of the comparison.
+
+    python benchmarks/pqn_minatar.py --suite --games Breakout-MinAtar
 """
 
 from __future__ import annotations
@@ -41,6 +51,10 @@ from pqn import SHIM, _last_json, emit, greedy_returns  # noqa: E402
 
 NUM_ENVS, ROLLOUT = 128, 32
 EPISODES = 32
+# the MinAtar suite's games, budget and seeds (benchmarks/minatar_suite.py)
+SUITE_GAMES = ("Asterix-MinAtar", "Breakout-MinAtar", "Freeway-MinAtar", "Seaquest-MinAtar",
+               "SpaceInvaders-MinAtar")
+SUITE_STEPS, SUITE_SEEDS = 1_000_000, 3
 # purejaxql's pqn_minatar.yaml in qlearn's PQNConfig fields (epsilon decay: 10% of the run)
 CONFIG = dict(network="minatar_cnn", norm="layer_norm", optimizer="radam",
               learning_rate=5e-4, learning_rate_decay=True, max_grad_norm=10.0, gamma=0.99,
@@ -71,18 +85,20 @@ def child_peer_eval(peer_dir: str, models: str, game: str) -> None:
     from purejaxql.pqn_minatar import QNetwork  # their network class, their file
     from purejaxql.utils.save_load import load_params
 
-    path = next(Path(models).glob("*.safetensors"))
+    paths = sorted(Path(models).glob("*.safetensors"),
+                   key=lambda p: int(re.search(r"vmap(\d+)", p.name).group(1)))
     config = OmegaConf.load(next(Path(models).glob("*_config.yaml")))
     env, env_params = gymnax.make(game)  # gymnax 1.x: step returns 6 values
     network = QNetwork(action_dim=env.action_space(env_params).n,
                        norm_type=config["NORM_TYPE"], norm_input=config.get("NORM_INPUT", False))
     init = network.init(jax.random.PRNGKey(0),
                         jnp.zeros((1, *env.observation_space(env_params).shape)), train=False)
-    variables = {"params": load_params(path), "batch_stats": init["batch_stats"]}
-
-    returns = jax.jit(lambda key: greedy_returns(network, variables, env, env_params, key,
-                                                 EPISODES))(jax.random.PRNGKey(10_000))
-    print(json.dumps({"final_return": float(returns.mean())}))
+    evaluate = jax.jit(lambda variables, key: greedy_returns(network, variables, env,
+                                                             env_params, key, EPISODES))
+    finals = [float(evaluate({"params": load_params(path), "batch_stats": init["batch_stats"]},
+                             jax.random.PRNGKey(10_000 + i)).mean())
+              for i, path in enumerate(paths)]
+    print(json.dumps({"final_return": finals[0], "finals": finals}))
 
 
 def run_qlearn(game: str, steps: int) -> None:
@@ -99,11 +115,13 @@ def run_qlearn(game: str, steps: int) -> None:
     emit(row)
 
 
-def run_purejaxql(game: str, steps: int, peer_dir: str, peer_python: str, save: Path) -> None:
+def run_purejaxql(game: str, steps: int, peer_dir: str, peer_python: str, save: Path,
+                  seeds: int = 1) -> dict:
     env = {**os.environ, "PYTHONPATH": peer_dir, "WANDB_MODE": "disabled"}
     command = [peer_python, str(SHIM), "purejaxql/pqn_minatar.py", "+alg=pqn_minatar",
                f"alg.ENV_NAME={game}", f"alg.TOTAL_TIMESTEPS={steps}",
-               f"alg.TOTAL_TIMESTEPS_DECAY={steps}", "NUM_SEEDS=1", f"SAVE_PATH={save}"]
+               f"alg.TOTAL_TIMESTEPS_DECAY={steps}", f"NUM_SEEDS={seeds}",
+               f"SAVE_PATH={save}"]
     start = time.perf_counter()
     proc = subprocess.run(command, capture_output=True, text=True, env=env, cwd=peer_dir)
     row = {"benchmark": "pqn_minatar", "library": "purejaxql", "game": game,
@@ -112,7 +130,8 @@ def run_purejaxql(game: str, steps: int, peer_dir: str, peer_python: str, save: 
     took = re.search(r"Took ([0-9.]+) seconds", proc.stdout)
     if proc.returncode != 0 or took is None:
         row["error"] = (proc.stderr or proc.stdout).strip()[-800:]
-        return emit(row)
+        emit(row)
+        return row
     row["took_s"] = round(float(took.group(1)), 1)
     evaluation = subprocess.run([peer_python, __file__, "--child", "peer-eval", "--game", game,
                                  "--peer-dir", peer_dir, "--models", str(save / game)],
@@ -122,6 +141,36 @@ def run_purejaxql(game: str, steps: int, peer_dir: str, peer_python: str, save: 
     else:
         row.update(_last_json(evaluation.stdout), eval_episodes=EPISODES)
     emit(row)
+    return row
+
+
+def suite_result(game: str, steps: int, seeds: int, peer_dir: str, peer_python: str,
+                 results_dir: Path) -> None:
+    """One game of the peer at the MinAtar suite's budget, as a suite result file."""
+    path = results_dir / f"{game}__purejaxql.jsonl"
+    if path.exists():
+        return emit({"job": path.stem, "status": "done"})
+    with tempfile.TemporaryDirectory(prefix="purejaxql-suite-") as save:
+        row = run_purejaxql(game, steps, peer_dir, peer_python, Path(save), seeds)
+    if "finals" not in row:
+        return None
+    final_step = steps // (NUM_ENVS * ROLLOUT) * NUM_ENVS * ROLLOUT
+    peer_commit = subprocess.run(["git", "-C", peer_dir, "rev-parse", "HEAD"],
+                                 capture_output=True, text=True).stdout.strip()
+    header = {"kind": "header", "job": path.stem, "game": game, "algo": "purejaxql",
+              "commit": peer_commit, "command": "python benchmarks/pqn_minatar.py --suite "
+              f"--games {game} --peer-dir {peer_dir} --peer-python {peer_python}",
+              "peer_command": row["command"],
+              "machine": {"cpu_count": os.cpu_count(), "load_avg_end": row["load"]},
+              "wall_s": row["wall_s"], "took_s": row["took_s"], "final_step": final_step,
+              "settings": {"algo": "purejaxql", "preset": "pqn_minatar.yaml", "env": game,
+                           "total_steps": steps, "num_seeds": seeds, "num_envs": NUM_ENVS,
+                           "num_eval_episodes": EPISODES, "eval_epsilon": 0.0,
+                           "repeat_action_probability": 0.0}}
+    lines = [header] + [{"kind": "seed", "seed": i, "curve": [[final_step, value]],
+                         "final_return": value} for i, value in enumerate(row["finals"])]
+    path.write_text("".join(json.dumps(line) + "\n" for line in lines))
+    emit({"job": path.stem, "status": "written", "finals": row["finals"]})
 
 
 def main() -> None:
@@ -134,6 +183,11 @@ def main() -> None:
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--game", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--models", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--suite", action="store_true",
+                        help="the peer alone at the MinAtar suite's budget (1M env steps, "
+                             "3 seeds, all five games unless --games), as suite result files")
+    parser.add_argument("--results-dir", type=Path,
+                        default=Path(__file__).resolve().parent / "results" / "minatar")
     args = parser.parse_args()
     steps = args.steps // (NUM_ENVS * ROLLOUT) * NUM_ENVS * ROLLOUT
     if args.child == "qlearn":
@@ -141,6 +195,12 @@ def main() -> None:
     if args.child == "peer-eval":
         return child_peer_eval(args.peer_dir, args.models, args.game)
     peer_dir = str(Path(args.peer_dir).resolve())
+    if args.suite:
+        games = args.games if "--games" in sys.argv else SUITE_GAMES
+        for game in games:
+            suite_result(game, SUITE_STEPS, SUITE_SEEDS, peer_dir, args.peer_python,
+                         args.results_dir)
+        return None
     save = Path(tempfile.mkdtemp(prefix="purejaxql-minatar-"))
     for game in args.games:
         run_qlearn(game, steps)

@@ -30,13 +30,14 @@ def _rows(finals, steps=(50_000, 100_000)):
             for i, step in enumerate(steps) for seed, final in enumerate(finals)]
 
 
-def _write(suite, folder: Path, job: str, preset: str, sticky: float, finals, wall: float):
+def _write(suite, folder: Path, job: str, preset: str, sticky: float, finals, wall: float,
+           steps=(50_000, 100_000)):
     header = {"kind": "header", "job": job, "commit": "0123456789abcdef", "command": "cmd",
               "machine": {"platform": "Linux", "cpu_count": 2, "jax": "0", "device": "cpu"},
               "wall_s": wall, "final_step": 100_000,
               "settings": {"preset": preset, "num_eval_episodes": 32, "eval_epsilon": 0.0,
                            "repeat_action_probability": sticky}}
-    suite.write_result(folder / f"{job}.jsonl", header, _rows(finals))
+    suite.write_result(folder / f"{job}.jsonl", header, _rows(finals, steps))
 
 
 def test_report_from_hand_made_results(suite, tmp_path):
@@ -44,6 +45,9 @@ def test_report_from_hand_made_results(suite, tmp_path):
            1234.0)
     _write(suite, tmp_path, "Breakout-MinAtar__pqn", "pqn-minatar", 0.0, [4.0, 6.0, 8.0],
            56.0)
+    # a peer whose script keeps no curve: one point per seed, its final return
+    _write(suite, tmp_path, "Breakout-MinAtar__purejaxql", "pqn_minatar.yaml", 0.0,
+           [5.0, 7.0, 9.0], 78.0, steps=(100_000,))
     lines = (tmp_path / "Breakout-MinAtar__dqn.jsonl").read_text().splitlines()
     assert len(lines) == 5  # the header and one line per seed
     assert json.loads(lines[4]) == {"kind": "seed", "seed": 3, "final_return": 100.0,
@@ -61,13 +65,16 @@ def test_report_from_hand_made_results(suite, tmp_path):
     assert summary["aggregate"]["pqn"]["iqm"] == pytest.approx(2.4)
     assert "rainbow" not in summary["aggregate"]
     assert "Breakout-MinAtar__rainbow" in summary["missing"]
-    assert len(summary["missing"]) == 5 * len(suite.ALGOS) - 2
+    assert len(summary["missing"]) == 5 * (len(suite.ALGOS) + len(suite.PEERS)) - 3
+    assert "Freeway-MinAtar__purejaxql" in summary["missing"]
+    assert breakout["purejaxql"]["iqm"] == pytest.approx(7.0)
 
     page = doc.read_text()
     assert "| dqn | minatar | 100,000 | 2.50 | [" in page
     assert "| pqn | pqn-minatar | 100,000 | 6.00 | [" in page
     assert "| 4 | 1,234 | 0.1 | 0.0 | 32 | 0123456 |" in page
     assert "| rainbow | | | not run yet |" in page
+    assert "| purejaxql | pqn_minatar.yaml | 100,000 | 7.00 | [" in page
     assert "| pqn | 2.40 | [" in page
     assert "](figures/minatar_Breakout-MinAtar.png)" in page
     png = figures / "minatar_Breakout-MinAtar.png"
