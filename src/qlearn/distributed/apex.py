@@ -177,7 +177,7 @@ class ApexTrainer(ApexCheckpoints, interfaces.Trainer):
         count.
         """
         start, num_iterations, evaluate = plan
-        before = skeleton.update_totals(state.book)
+        chunk_start = skeleton.update_totals(state.book)  # for the chunk's training metrics
         if state.restored:  # a checkpoint's state: its shards, then new actors
             self._start(state, hyperparams, state.snapshots)
             state.restored, state.snapshots = False, None
@@ -217,7 +217,7 @@ class ApexTrainer(ApexCheckpoints, interfaces.Trainer):
             self.stop()
         self.learner_updates = state.updates
         return state, self.local.close_chunk(state, hyperparams, evaluate, self.epsilons[0],
-                                             before)
+                                             chunk_start)
 
     def view(self, state: ApexState) -> interfaces.View:
         return self.local.view(state)
