@@ -8,6 +8,13 @@ again into a new folder on the cache it filled. Prints one JSON line per run (wa
 seconds from process start to exit, trials per minute) and the ratio per-trial / vmap,
 and checks that both gave the same table.
 
+``--scaling`` measures what a wider program costs: for 2 and for trials x 2 seeds, in a
+fresh process each, one training run of ``--steps`` and one of twice as many after a
+warm-up run; their difference is the compute of ``--steps`` (the fixed costs of a run,
+tracing and loading the program, cancel). On a CPU a program of 16x the seeds takes about
+16x the compute (no gain from the wider vectors), so the vmapped grid can gain at most the
+per-trial fixed costs.
+
 ``--optuna`` then searches the same 16 configurations (as categorical choices) with
 Optuna's TPE and median pruning, 16 trials, and prints the env steps it trained until a
 trial's final return reached the grid's best (the grid trains 16 x steps).
@@ -15,6 +22,7 @@ trial's final return reached the grid's best (the grid trains 16 x steps).
     python benchmarks/sweep.py                 # cold caches, then warm
     python benchmarks/sweep.py --steps 5000    # a quicker look
     python benchmarks/sweep.py --no-warm --optuna
+    python benchmarks/sweep.py --scaling --no-grid
 
 Wall-clock on whatever machine runs this; on a shared machine say so with the figures.
 """
@@ -82,6 +90,37 @@ def run(backend: str, spec_path: Path, out: Path, cache: Path) -> dict:
             "note": done.stderr.strip().splitlines()[0] if done.stderr.strip() else ""}
 
 
+def scaling_child(seeds: int, steps: int) -> None:
+    """Under ``--child-scaling``: fixed and compute seconds of one ``seeds``-wide run."""
+    import qlearn
+
+    options = dict(env="CartPole-v1", seeds=seeds, eval_period=max(steps // 10, 1),
+                   target_update_period=100, tau=0.1, out=None)
+    seconds = {}
+    for label, total in (("warm-up", steps), ("once", steps), ("twice", 2 * steps)):
+        began = time.perf_counter()
+        qlearn.train(total_steps=total, checkpoint_period=total, **options)
+        seconds[label] = time.perf_counter() - began
+    compute = seconds["twice"] - seconds["once"]
+    print(json.dumps({"seeds": seeds, "steps": steps, "compute_s": round(compute, 2),
+                      "fixed_s": round(seconds["once"] - compute, 2)}))
+
+
+def scaling(steps: int, seeds: int) -> None:
+    """Compute of a 2-seed run against a whole grid's width, each in a fresh process."""
+    rows = {}
+    for width in (seeds, seeds * len(LEARNING_RATES) * len(TAUS)):
+        done = subprocess.run([sys.executable, __file__, "--child-scaling", str(width),
+                               "--steps", str(steps)], capture_output=True, text=True)
+        if done.returncode != 0:
+            raise SystemExit(f"scaling {width}: exit {done.returncode}\n{done.stderr[-2000:]}")
+        rows[width] = json.loads(done.stdout.strip().splitlines()[-1])
+        print(json.dumps(rows[width]), flush=True)
+    narrow, wide = rows[seeds]["compute_s"], rows[max(rows)]["compute_s"]
+    print(json.dumps({"compute_wide_over_narrow": round(wide / narrow, 2),
+                      "width_ratio": max(rows) // seeds}), flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=20_000)
@@ -90,7 +129,20 @@ def main() -> None:
                         help="skip the second, warm-cache run of each backend")
     parser.add_argument("--optuna", action="store_true",
                         help="also the Optuna search (TPE, median pruning) of the same grid")
+    parser.add_argument("--scaling", action="store_true",
+                        help="also the compute of a 2-seed run against the grid's width")
+    parser.add_argument("--no-grid", dest="grid", action="store_false",
+                        help="skip the per-trial against vmap comparison")
+    parser.add_argument("--child-scaling", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.optuna and not args.grid:
+        parser.error("--optuna compares with the grid: leave out --no-grid")
+    if args.child_scaling is not None:
+        return scaling_child(args.child_scaling, args.steps)
+    if args.scaling:
+        scaling(args.steps, args.seeds)
+    if not args.grid:
+        return None
     with tempfile.TemporaryDirectory() as folder:
         folder = Path(folder)
         spec_path = folder / "grid.json"
