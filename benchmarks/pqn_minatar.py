@@ -144,6 +144,21 @@ def run_purejaxql(game: str, steps: int, peer_dir: str, peer_python: str, save: 
     return row
 
 
+PEER_MACHINE = ("import json, os, platform, jax; d = jax.devices()[0]; print(json.dumps("
+                "{'platform': platform.platform(), 'python': platform.python_version(), "
+                "'cpu_count': os.cpu_count(), 'jax': jax.__version__, "
+                "'device': f'{d.platform}:{d.device_kind}'}))")
+
+
+def peer_machine(peer_python: str) -> dict:
+    """The machine and the peer venv's Python and JAX, as the suite's headers record them."""
+    done = subprocess.run([peer_python, "-c", PEER_MACHINE], capture_output=True, text=True)
+    try:
+        return json.loads(done.stdout.strip().splitlines()[-1])
+    except (IndexError, ValueError):
+        return {"cpu_count": os.cpu_count()}
+
+
 def suite_result(game: str, steps: int, seeds: int, peer_dir: str, peer_python: str,
                  results_dir: Path) -> None:
     """One game of the peer at the MinAtar suite's budget, as a suite result file."""
@@ -161,7 +176,7 @@ def suite_result(game: str, steps: int, seeds: int, peer_dir: str, peer_python: 
               "commit": peer_commit, "command": "python benchmarks/pqn_minatar.py --suite "
               f"--games {game} --peer-dir {peer_dir} --peer-python {peer_python}",
               "peer_command": row["command"],
-              "machine": {"cpu_count": os.cpu_count(), "load_avg_end": row["load"]},
+              "machine": {**peer_machine(peer_python), "load_avg_end": row["load"]},
               "wall_s": row["wall_s"], "took_s": row["took_s"], "final_step": final_step,
               "settings": {"algo": "purejaxql", "preset": "pqn_minatar.yaml", "env": game,
                            "total_steps": steps, "num_seeds": seeds, "num_envs": NUM_ENVS,
