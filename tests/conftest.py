@@ -69,3 +69,16 @@ def assert_resume_is_exact(config, folder, interrupt_step: int, **options):
     assert [r["eval_return_mean"] for r in resumed.metrics] == \
         [r["eval_return_mean"] for r in whole.metrics]
     return whole
+
+
+@pytest.fixture(scope="module")
+def ray_instance():
+    """A local Ray instance with 2 CPUs for one test module (the sweeps' Ray backend),
+    started from a new interpreter (ray_runtime.connect): ray.init here would fork this
+    process, which has JAX's threads, with a Python preexec_fn."""
+    ray = pytest.importorskip("ray")
+    from qlearn.distributed import ray_runtime
+
+    assert ray_runtime.connect("test", "ray_instance", num_cpus=2, log_to_driver=False)
+    yield ray
+    ray_runtime.shutdown()

@@ -185,18 +185,6 @@ def local_sweep(tmp_path_factory):
     return result
 
 
-@pytest.fixture(scope="module")
-def ray_instance():
-    # Started from a new interpreter (ray_runtime.connect): ray.init here would fork this
-    # process, which has JAX's threads, with a Python preexec_fn.
-    ray = pytest.importorskip("ray")
-    from qlearn.distributed import ray_runtime
-
-    assert ray_runtime.connect("test", "ray_instance", num_cpus=2, log_to_driver=False)
-    yield ray
-    ray_runtime.shutdown()
-
-
 @pytest.mark.edge
 def test_local_sweep_writes_the_table_figures_and_run_folders(local_sweep):
     out = local_sweep.out

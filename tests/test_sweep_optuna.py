@@ -99,17 +99,6 @@ def test_the_pruner_is_told_the_objective_so_far():
     assert sweep_optuna.so_far(rows, "auc_return") == 27.5
 
 
-@pytest.fixture(scope="module")
-def ray_instance():
-    # a new interpreter's Ray (ray_runtime.connect), as tests/test_sweep.py's
-    ray = pytest.importorskip("ray")
-    from qlearn.distributed import ray_runtime
-
-    assert ray_runtime.connect("test", "ray_instance", num_cpus=2, log_to_driver=False)
-    yield ray
-    ray_runtime.shutdown()
-
-
 @pytest.mark.slow
 def test_a_trial_on_ray_waits_for_the_verdict_and_stops_where_it_is_told(ray_instance):
     from qlearn.distributed import ray_sweep
