@@ -81,12 +81,19 @@ def figure(game: str, found: dict, path: Path, algos) -> Path:
         values = np.array([[point[1] for point in c[:n]] for c in item["curves"]], float)
         color = f"C{list(algos).index(algo) % 10}"
         label = f"{algo} ({len(values)} seeds)"
-        if n == 1:  # a final return only (a peer whose script keeps no curve): min, mean, max
-            mean = values.mean(0)
-            ax.errorbar(steps, mean, yerr=[mean - values.min(0), values.max(0) - mean],
-                        color=color, fmt="o", capsize=4, label=f"{label}, final only")
-            continue
-        ax.plot(steps, values.mean(0), color=color, label=label)
+        # a peer's own curve (header "curve" says what it measures) is not qlearn's greedy
+        # evaluation: dashed, with the finals (min, mean, max) as a point at the last step
+        peer_curve = "curve" in item["header"]
+        if n == 1 or peer_curve:
+            finals = np.asarray(item["finals"], float)
+            mean, last = finals.mean(), item["header"].get("final_step", steps[-1])
+            ax.errorbar([last], [mean], yerr=[[mean - finals.min()], [finals.max() - mean]],
+                        color=color, fmt="o", capsize=4,
+                        label=f"{label}, final" + ("" if peer_curve else " only"))
+            if n == 1:
+                continue
+        ax.plot(steps, values.mean(0), color=color, linestyle="--" if peer_curve else "-",
+                label=f"{algo}, its own test during training" if peer_curve else label)
         ax.fill_between(steps, values.min(0), values.max(0), color=color, alpha=0.2,
                         linewidth=0)
     episodes = {item["header"]["settings"]["num_eval_episodes"] for item in found.values()}
@@ -145,9 +152,12 @@ def markdown(summary: dict, algos, figure_paths: dict, doc: Path) -> str:
            "`python benchmarks/minatar_suite.py --report`. The purejaxql rows are their "
            "`pqn_minatar.py` with its own MinAtar config (the one qlearn's `pqn-minatar` "
            "preset copies), 3 vmapped seeds at the same budget, run unmodified by "
-           "`python benchmarks/pqn_minatar.py --suite`; their script keeps no curve, so "
-           "their final return is the greedy return (32 episodes) of each seed's saved "
-           "parameters.", ""]
+           "`python benchmarks/pqn_minatar.py --suite`. Their final return is the greedy "
+           "return (32 episodes) of each seed's saved parameters, evaluated as qlearn's "
+           "are; their curve (dashed) is their script's own test during training, read "
+           "from its W&B offline log: the mean return of the episodes that 128 greedy envs "
+           "end within the game's step limit, which counts short episodes more often than "
+           "long ones, so it is not the same measure as the final point.", ""]
     for game, found in summary["games"].items():
         out += [f"## {game}", "", *game_table(found, algos), ""]
         if game in figure_paths:

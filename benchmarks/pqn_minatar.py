@@ -28,7 +28,9 @@ seeds: ``--suite`` runs purejaxql with ``NUM_SEEDS=3`` (vmapped, as their script
 1M env steps on each game without a result file and writes
 ``benchmarks/results/minatar/<game>__purejaxql.jsonl`` in the suite's format; each
 seed's final return is the greedy return (32 episodes) of its saved parameters, its
-curve that one point (their script keeps its test returns in memory only). The suite's
+curve their script's own test during training, which it reports only to W&B: the run
+turns their W&B reporting on in offline mode with their ``WANDB_LOG_ALL_SEEDS`` option
+and reads the log back (``wandb_file.py``). The suite's
 qlearn PQN job is the other side of the comparison.
 
     python benchmarks/pqn_minatar.py --suite --games Breakout-MinAtar
@@ -51,6 +53,7 @@ from pqn import SHIM, _last_json, emit, greedy_returns  # noqa: E402
 
 NUM_ENVS, ROLLOUT = 128, 32
 EPISODES = 32
+PEER_TEST_ENVS = 128  # pqn_minatar.yaml's TEST_NUM_ENVS
 # the MinAtar suite's games, budget and seeds (benchmarks/minatar_suite.py)
 SUITE_GAMES = ("Asterix-MinAtar", "Breakout-MinAtar", "Freeway-MinAtar", "Seaquest-MinAtar",
                "SpaceInvaders-MinAtar")
@@ -75,8 +78,9 @@ def child_qlearn(game: str, steps: int) -> None:
                       "evals": [[r["step"], round(r["eval_return_mean"], 2)] for r in rows]}))
 
 
-def child_peer_eval(peer_dir: str, models: str, game: str) -> None:
-    """Under the peer venv: greedy returns of purejaxql's saved parameters."""
+def child_peer_eval(peer_dir: str, models: str, game: str, wandb_dir: str | None) -> None:
+    """Under the peer venv: greedy returns of purejaxql's saved parameters, and each seed's
+    test-during-training curve from their W&B offline run if ``wandb_dir`` is given."""
     sys.path.insert(0, peer_dir)
     import gymnax
     import jax
@@ -98,7 +102,31 @@ def child_peer_eval(peer_dir: str, models: str, game: str) -> None:
     finals = [float(evaluate({"params": load_params(path), "batch_stats": init["batch_stats"]},
                              jax.random.PRNGKey(10_000 + i)).mean())
               for i, path in enumerate(paths)]
-    print(json.dumps({"final_return": finals[0], "finals": finals}))
+    out = {"final_return": finals[0], "finals": finals}
+    if wandb_dir is not None:
+        seed_keys = jax.random.split(jax.random.PRNGKey(config["SEED"]), len(paths))[:, 0]
+        out["test_curves"] = peer_test_curves(wandb_dir, [int(k) for k in seed_keys], config)
+    print(json.dumps(out))
+
+
+def peer_test_curves(wandb_dir: str, seed_keys: list[int], config) -> list[list]:
+    """Each seed's [[env step, their test return], ...] from purejaxql's W&B offline run
+    (``WANDB_LOG_ALL_SEEDS`` prefixes every metric with ``rng<first word of the seed's
+    key>/``). Their test runs ``TEST_NUM_ENVS`` greedy envs for one episode's step limit
+    every ``TEST_INTERVAL`` of the updates and logs the mean return of the episodes that
+    ended; between tests every row repeats the last one, so only the rows of the updates
+    that ran a test are kept."""
+    from wandb_file import history
+
+    updates = config["TOTAL_TIMESTEPS"] // config["NUM_STEPS"] // config["NUM_ENVS"]
+    interval = int(updates * config["TEST_INTERVAL"])
+    _, rows = history(Path(wandb_dir))
+    curves = []
+    for key in seed_keys:
+        name, step = f"rng{key}/test/returned_episode_returns", f"rng{key}/env_step"
+        curves.append([[int(row[step]), float(row[name])] for row in rows
+                       if name in row and int(row[f"rng{key}/update_steps"]) % interval == 0])
+    return curves
 
 
 def run_qlearn(game: str, steps: int) -> None:
@@ -116,12 +144,19 @@ def run_qlearn(game: str, steps: int) -> None:
 
 
 def run_purejaxql(game: str, steps: int, peer_dir: str, peer_python: str, save: Path,
-                  seeds: int = 1) -> dict:
-    env = {**os.environ, "PYTHONPATH": peer_dir, "WANDB_MODE": "disabled"}
+                  seeds: int = 1, test_curves: bool = False) -> dict:
+    """Their script, then the greedy evaluation of its saved parameters. ``test_curves``:
+    their W&B reporting on, offline into ``save`` (their own option: every seed's metrics,
+    their test returns among them), read back by the evaluation."""
+    wandb = "offline" if test_curves else "disabled"
+    env = {**os.environ, "PYTHONPATH": peer_dir, "WANDB_MODE": wandb, "WANDB_DIR": str(save),
+           "WANDB_SILENT": "true"}
     command = [peer_python, str(SHIM), "purejaxql/pqn_minatar.py", "+alg=pqn_minatar",
                f"alg.ENV_NAME={game}", f"alg.TOTAL_TIMESTEPS={steps}",
                f"alg.TOTAL_TIMESTEPS_DECAY={steps}", f"NUM_SEEDS={seeds}",
-               f"SAVE_PATH={save}"]
+               f"SAVE_PATH={save}", f"WANDB_MODE={wandb}"]
+    if test_curves:
+        command.append("++alg.WANDB_LOG_ALL_SEEDS=True")
     start = time.perf_counter()
     proc = subprocess.run(command, capture_output=True, text=True, env=env, cwd=peer_dir)
     row = {"benchmark": "pqn_minatar", "library": "purejaxql", "game": game,
@@ -133,9 +168,11 @@ def run_purejaxql(game: str, steps: int, peer_dir: str, peer_python: str, save: 
         emit(row)
         return row
     row["took_s"] = round(float(took.group(1)), 1)
-    evaluation = subprocess.run([peer_python, __file__, "--child", "peer-eval", "--game", game,
-                                 "--peer-dir", peer_dir, "--models", str(save / game)],
-                                capture_output=True, text=True, env=env)
+    evaluate = [peer_python, __file__, "--child", "peer-eval", "--game", game,
+                "--peer-dir", peer_dir, "--models", str(save / game)]
+    if test_curves:
+        evaluate += ["--wandb-dir", str(save / "wandb")]
+    evaluation = subprocess.run(evaluate, capture_output=True, text=True, env=env)
     if evaluation.returncode != 0:
         row["eval_error"] = evaluation.stderr.strip()[-800:]
     else:
@@ -166,7 +203,8 @@ def suite_result(game: str, steps: int, seeds: int, peer_dir: str, peer_python: 
     if path.exists():
         return emit({"job": path.stem, "status": "done"})
     with tempfile.TemporaryDirectory(prefix="purejaxql-suite-") as save:
-        row = run_purejaxql(game, steps, peer_dir, peer_python, Path(save), seeds)
+        row = run_purejaxql(game, steps, peer_dir, peer_python, Path(save), seeds,
+                            test_curves=True)
     if "finals" not in row:
         return None
     final_step = steps // (NUM_ENVS * ROLLOUT) * NUM_ENVS * ROLLOUT
@@ -182,8 +220,15 @@ def suite_result(game: str, steps: int, seeds: int, peer_dir: str, peer_python: 
                            "total_steps": steps, "num_seeds": seeds, "num_envs": NUM_ENVS,
                            "num_eval_episodes": EPISODES, "eval_epsilon": 0.0,
                            "repeat_action_probability": 0.0}}
-    lines = [header] + [{"kind": "seed", "seed": i, "curve": [[final_step, value]],
-                         "final_return": value} for i, value in enumerate(row["finals"])]
+    curves = row.get("test_curves") or [[] for _ in row["finals"]]
+    if any(curves):
+        header["curve"] = (f"their test during training: mean return of the episodes that "
+                           f"{PEER_TEST_ENVS} greedy envs end within the game's step limit, "
+                           f"every 5% of the updates; final return: the greedy evaluation "
+                           f"({EPISODES} episodes) of the saved parameters")
+    lines = [header] + [{"kind": "seed", "seed": i, "curve": curve or [[final_step, value]],
+                         "final_return": value}
+                        for i, (value, curve) in enumerate(zip(row["finals"], curves))]
     path.write_text("".join(json.dumps(line) + "\n" for line in lines))
     emit({"job": path.stem, "status": "written", "finals": row["finals"]})
 
@@ -198,6 +243,7 @@ def main() -> None:
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--game", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--models", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--wandb-dir", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--suite", action="store_true",
                         help="the peer alone at the MinAtar suite's budget (1M env steps, "
                              "3 seeds, all five games unless --games), as suite result files")
@@ -208,7 +254,7 @@ def main() -> None:
     if args.child == "qlearn":
         return child_qlearn(args.game, steps)
     if args.child == "peer-eval":
-        return child_peer_eval(args.peer_dir, args.models, args.game)
+        return child_peer_eval(args.peer_dir, args.models, args.game, args.wandb_dir)
     peer_dir = str(Path(args.peer_dir).resolve())
     if args.suite:
         games = args.games if "--games" in sys.argv else SUITE_GAMES

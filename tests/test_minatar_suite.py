@@ -45,7 +45,7 @@ def test_report_from_hand_made_results(suite, tmp_path):
            1234.0)
     _write(suite, tmp_path, "Breakout-MinAtar__pqn", "pqn-minatar", 0.0, [4.0, 6.0, 8.0],
            56.0)
-    # a peer whose script keeps no curve: one point per seed, its final return
+    # a peer row with a final return only: one point per seed
     _write(suite, tmp_path, "Breakout-MinAtar__purejaxql", "pqn_minatar.yaml", 0.0,
            [5.0, 7.0, 9.0], 78.0, steps=(100_000,))
     lines = (tmp_path / "Breakout-MinAtar__dqn.jsonl").read_text().splitlines()
@@ -80,6 +80,53 @@ def test_report_from_hand_made_results(suite, tmp_path):
     png = figures / "minatar_Breakout-MinAtar.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert sorted(p.name for p in figures.iterdir()) == [png.name]  # only games with files
+
+
+def test_a_peers_own_curve_is_drawn_but_its_final_is_the_greedy_evaluation(suite, tmp_path):
+    """A peer row with its script's test curve: the table and aggregate take the seeds'
+    final_return (the greedy evaluation), never the curve's last point."""
+    _write(suite, tmp_path, "Asterix-MinAtar__pqn", "pqn-minatar", 0.0, [4.0, 6.0, 8.0], 5.0)
+    header = {"kind": "header", "job": "Asterix-MinAtar__purejaxql", "commit": "fedcba987654",
+              "command": "cmd", "machine": {}, "wall_s": 9.0, "final_step": 100_000,
+              "curve": "their test during training",
+              "settings": {"preset": "pqn_minatar.yaml", "num_eval_episodes": 32,
+                           "eval_epsilon": 0.0, "repeat_action_probability": 0.0}}
+    seeds = [{"kind": "seed", "seed": i, "final_return": final,
+              "curve": [[49_152, 1.0], [98_304, 50.0]]} for i, final in enumerate([2.0, 3.0])]
+    (tmp_path / "Asterix-MinAtar__purejaxql.jsonl").write_text(
+        "".join(json.dumps(line) + "\n" for line in [header, *seeds]))
+    doc, figures = tmp_path / "page" / "minatar.md", tmp_path / "page" / "figures"
+    summary = suite.write_report(tmp_path, doc, figures)
+    assert summary["games"]["Asterix-MinAtar"]["purejaxql"]["iqm"] == pytest.approx(2.5)
+    assert "| purejaxql | pqn_minatar.yaml | 100,000 | 2.50 | [" in doc.read_text()
+    assert (figures / "minatar_Asterix-MinAtar.png").read_bytes()[:4] == b"\x89PNG"
+
+
+@pytest.mark.edge
+def test_the_peers_test_curves_come_from_its_wandb_log(tmp_path, monkeypatch):
+    """Rows logged as purejaxql's script logs them with WANDB_LOG_ALL_SEEDS (every update,
+    each seed's metrics under rng<first word of its key>/, the last test repeated between
+    tests): each seed gets the rows of the updates that ran a test, in order."""
+    wandb = pytest.importorskip("wandb")
+    spec = importlib.util.spec_from_file_location("pqn_minatar",
+                                                  ROOT / "benchmarks" / "pqn_minatar.py")
+    peer = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(peer)
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    config = {"TOTAL_TIMESTEPS": 40 * 64, "NUM_STEPS": 8, "NUM_ENVS": 8, "TEST_INTERVAL": 0.25}
+    keys = [17, 4_000_000_000]  # 40 updates, a test every 10
+    run = wandb.init(mode="offline", dir=str(tmp_path), project="p")
+    for update in range(1, 41):
+        tested = update // 10 * 10
+        row = {"update_steps": update}
+        for seed, key in enumerate(keys):
+            row.update({f"rng{key}/update_steps": update, f"rng{key}/env_step": update * 64,
+                        f"rng{key}/test/returned_episode_returns": tested + seed / 10})
+        run.log(row, step=update)
+    run.finish()
+    curves = peer.peer_test_curves(str(tmp_path / "wandb"), keys, config)
+    assert curves == [[[640 * k, 10.0 * k] for k in (1, 2, 3, 4)],
+                      [[640 * k, pytest.approx(10.0 * k + 0.1)] for k in (1, 2, 3, 4)]]
 
 
 def test_jobs_list_and_refusals(suite, tmp_path, capsys):

@@ -7,6 +7,7 @@ names refused in one line; no tracker library imported unless asked for."""
 from __future__ import annotations
 
 import csv
+import importlib.util
 import json
 import math
 import os
@@ -25,6 +26,7 @@ from qlearn.errors import ConfigError
 from qlearn.experiment import trackers
 from qlearn.experiment.run_folder import METRIC_COLUMNS, RunWriter
 
+ROOT = Path(__file__).resolve().parents[1]
 SHORT = dict(total_steps=1500, eval_period=500, checkpoint_period=500)
 
 
@@ -210,43 +212,13 @@ def test_the_cli_takes_a_tracker_by_its_import_path(run_cli, tmp_path):
 
 
 # ----- W&B and MLflow, offline, read back ------------------------------------------------
-def _wandb_records(path: Path) -> list:
-    """The records of a W&B run file (RUN/wandb/.../run-ID.wandb): a 7-byte header, then
-    LevelDB-log records (crc32c u32, length u16, type u8: full 1, first 2, middle 3, last
-    4) in 32 KiB blocks, each a wandb_internal_pb2.Record."""
-    from wandb.proto import wandb_internal_pb2
-
-    data, i, records, part = path.read_bytes(), 7, [], b""
-    assert data[:4] == b":W&B"
-    while i + 7 <= len(data):
-        left = 32768 - i % 32768
-        if left < 7:
-            i += left
-            continue
-        length, kind = int.from_bytes(data[i + 4:i + 6], "little"), data[i + 6]
-        if kind == 0 and length == 0:  # zero padding to the block's end
-            i += left
-            continue
-        part += data[i + 7:i + 7 + length]
-        i += 7 + length
-        if kind in (1, 4):
-            records.append(wandb_internal_pb2.Record.FromString(part))
-            part = b""
-    return records
-
-
 def _wandb_history(run_dir: Path) -> tuple[set, list[dict]]:
     """(the run ids, every logged row) of the W&B files of a run folder."""
-    ids, rows = set(), []
-    for path in sorted((run_dir / "wandb").glob("offline-run-*/run-*.wandb")):
-        for record in _wandb_records(path):
-            kind = record.WhichOneof("record_type")
-            if kind == "run":
-                ids.add(record.run.run_id)
-            elif kind == "history":
-                rows.append({item.key or "/".join(item.nested_key): json.loads(item.value_json)
-                             for item in record.history.item})
-    return ids, rows
+    spec = importlib.util.spec_from_file_location("wandb_file",
+                                                  ROOT / "benchmarks" / "wandb_file.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.history(run_dir / "wandb")
 
 
 def _resume_from_first_checkpoint(run: Path, **options):
