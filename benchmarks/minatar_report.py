@@ -136,8 +136,11 @@ def game_table(found: dict, algos) -> list[str]:
     return lines
 
 
-def markdown(summary: dict, algos, figure_paths: dict, doc: Path) -> str:
-    """The whole page; ``figure_paths``: game -> PNG written (linked relative to doc)."""
+def markdown(summary: dict, algos, figure_paths: dict, doc: Path,
+             findings: dict | None = None) -> str:
+    """The whole page; ``figure_paths``: game -> PNG written (linked relative to doc);
+    ``findings``: game -> what its table shows, read (Markdown, below its figure)."""
+    findings = findings or {}
     reference = summary["reference"]
     out = ["# MinAtar suite", "",
            "Five MinAtar games (gymnax ids) x algorithms, each at its preset's settings "
@@ -164,6 +167,8 @@ def markdown(summary: dict, algos, figure_paths: dict, doc: Path) -> str:
             rel = os.path.relpath(figure_paths[game], Path(doc).parent)
             out += [f"![{game}: greedy return against env steps, mean over seeds with "
                     f"min-max band]({rel})", ""]
+        if game in findings:
+            out += [findings[game].strip(), ""]
     out += [f"## Over games, normalised by {reference}", "",
             f"Each run's final return divided by {reference}'s IQM final on the same game, "
             f"pooled over the games where both ran (games where {reference}'s IQM is 0 "
@@ -195,10 +200,13 @@ def markdown(summary: dict, algos, figure_paths: dict, doc: Path) -> str:
 
 def write(results_dir: Path, doc: Path, figures: Path, games, algos,
           reference: str = "dqn") -> dict:
-    """Write the page ``doc`` and a PNG per game with results under ``figures``."""
+    """Write the page ``doc`` and a PNG per game with results under ``figures``; a game's
+    findings (what its results show, and why) are ``results_dir/findings/<game>.md``."""
     summary = summarise(results_dir, games, algos, reference)
+    findings = {game: path.read_text() for game in games
+                if (path := Path(results_dir) / "findings" / f"{game}.md").exists()}
     paths = {game: figure(game, found, Path(figures) / f"minatar_{game}.png", algos)
              for game, found in summary["games"].items() if found}
     Path(doc).parent.mkdir(parents=True, exist_ok=True)
-    Path(doc).write_text(markdown(summary, algos, paths, doc))
+    Path(doc).write_text(markdown(summary, algos, paths, doc, findings))
     return summary

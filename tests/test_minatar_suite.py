@@ -84,7 +84,8 @@ def test_report_from_hand_made_results(suite, tmp_path):
 
 def test_a_peers_own_curve_is_drawn_but_its_final_is_the_greedy_evaluation(suite, tmp_path):
     """A peer row with its script's test curve: the table and aggregate take the seeds'
-    final_return (the greedy evaluation), never the curve's last point."""
+    final_return (the greedy evaluation), never the curve's last point; a game's findings
+    file goes under its figure."""
     _write(suite, tmp_path, "Asterix-MinAtar__pqn", "pqn-minatar", 0.0, [4.0, 6.0, 8.0], 5.0)
     header = {"kind": "header", "job": "Asterix-MinAtar__purejaxql", "commit": "fedcba987654",
               "command": "cmd", "machine": {}, "wall_s": 9.0, "final_step": 100_000,
@@ -95,10 +96,16 @@ def test_a_peers_own_curve_is_drawn_but_its_final_is_the_greedy_evaluation(suite
               "curve": [[49_152, 1.0], [98_304, 50.0]]} for i, final in enumerate([2.0, 3.0])]
     (tmp_path / "Asterix-MinAtar__purejaxql.jsonl").write_text(
         "".join(json.dumps(line) + "\n" for line in [header, *seeds]))
+    (tmp_path / "findings").mkdir()
+    (tmp_path / "findings" / "Asterix-MinAtar.md").write_text("**Why.** A finding.\n")
     doc, figures = tmp_path / "page" / "minatar.md", tmp_path / "page" / "figures"
     summary = suite.write_report(tmp_path, doc, figures)
     assert summary["games"]["Asterix-MinAtar"]["purejaxql"]["iqm"] == pytest.approx(2.5)
-    assert "| purejaxql | pqn_minatar.yaml | 100,000 | 2.50 | [" in doc.read_text()
+    page = doc.read_text()
+    assert "| purejaxql | pqn_minatar.yaml | 100,000 | 2.50 | [" in page
+    # the game's finding follows its figure, before the next game's section
+    asterix = page[page.index("## Asterix-MinAtar"):page.index("## Breakout-MinAtar")]
+    assert asterix.index("minatar_Asterix-MinAtar.png") < asterix.index("**Why.** A finding.")
     assert (figures / "minatar_Asterix-MinAtar.png").read_bytes()[:4] == b"\x89PNG"
 
 
