@@ -175,3 +175,31 @@ def test_jobs_resolve_their_presets(suite):
     dqn, train = suite.resolve("Asterix-MinAtar", "dqn", 1_000_000, 3)
     assert (dqn.learning_rate, dqn.train_period, dqn.norm, train.preset) == \
         (2.5e-4, 1, "none", "minatar")
+
+
+def test_the_input_255_diagnosis_changes_only_the_networks_input(monkeypatch, capsys):
+    """minatar_diagnose.py's input-255: the same parameters give the plain network's
+    Q-values on obs / 255; an unknown job is refused before anything is changed."""
+    import jax
+    import jax.numpy as jnp
+
+    from qlearn.networks import catalog
+
+    spec = importlib.util.spec_from_file_location("minatar_diagnose",
+                                                  ROOT / "benchmarks" / "minatar_diagnose.py")
+    diagnose = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(diagnose)
+    monkeypatch.setattr(catalog, "MinAtarQNetwork", catalog.MinAtarQNetwork)  # restored after
+    plain = catalog.make_network("minatar_cnn", 5, (), norm="layer_norm")
+    with pytest.raises(SystemExit, match="unknown job 'Pong__pqn'"):
+        diagnose.main(["--change", "input-255", "--jobs", "Pong__pqn"])
+    assert catalog.make_network("minatar_cnn", 5, ()).__class__ is type(plain)
+    diagnose.input_255()
+    scaled = catalog.make_network("minatar_cnn", 5, (), norm="layer_norm")
+    obs = jax.random.uniform(jax.random.PRNGKey(1), (3, 10, 10, 4)) < 0.3
+    params = plain.init(jax.random.PRNGKey(0), obs)
+    assert jax.tree_util.tree_structure(scaled.init(jax.random.PRNGKey(0), obs)) == \
+        jax.tree_util.tree_structure(params)
+    expected = plain.apply(params, obs.astype(jnp.float32) / 255.0)
+    assert jnp.allclose(scaled.apply(params, obs), expected, atol=1e-6)
+    assert not jnp.allclose(scaled.apply(params, obs), plain.apply(params, obs), atol=1e-3)
