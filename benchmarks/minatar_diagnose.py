@@ -11,6 +11,12 @@ Changes:
 * ``input-255``: the MinAtar CNN divides its observations by 255 before its first layer,
   as purejaxql's ``QNetwork`` does. MinAtar's observations are 0/1 grids, so its first
   layer then sees 0 or 1/255; qlearn's network takes them as they are.
+* ``he-normal``: the convolution's and the dense layer's kernels start He-normal (as
+  purejaxql's) instead of LeCun-normal (Flax's default, qlearn's); the convolution is
+  Flax's ``nn.Conv``, the same function as qlearn's ``PatchConv``.
+
+Several changes apply together (``--change input-255 he-normal``: purejaxql's network;
+the folder is named ``input-255+he-normal``).
 
     python benchmarks/minatar_diagnose.py --change input-255 --jobs Asterix-MinAtar__pqn
 """
@@ -28,41 +34,63 @@ import minatar_suite  # noqa: E402
 DIAGNOSTICS = minatar_suite.RESULTS / "diagnostics"
 
 
-def input_255() -> None:
-    """Every MinAtar CNN built from here on divides its input by 255 first."""
+def network(changes: list[str]) -> type:
+    """The MinAtar CNN with ``changes`` made (a subclass of qlearn's; same parameters
+    unless "he-normal", which names its convolution as ``nn.Conv`` does)."""
     import flax.linen as nn
     import jax.numpy as jnp
 
-    from qlearn.networks import catalog, cnn
+    from qlearn.networks import cnn
+    from qlearn.networks.heads import q_head
+    from qlearn.networks.mlp import normalise
 
-    class InputOver255(cnn.MinAtarQNetwork):
+    scale = 1 / 255.0 if "input-255" in changes else 1.0
+
+    class Changed(cnn.MinAtarQNetwork):
         @nn.compact
         def __call__(self, obs, train: bool = False, fractions=None):
-            return super().__call__(obs.astype(jnp.float32) / 255.0, train, fractions)
+            x = obs.astype(jnp.float32) * scale
+            if "he-normal" not in changes:
+                return super().__call__(x, train, fractions)
+            he = nn.initializers.he_normal()
+            x = nn.Conv(16, (3, 3), padding="VALID", kernel_init=he)(x)
+            x = nn.relu(normalise(self.norm, x, train)).reshape((x.shape[0], -1))
+            x = nn.relu(normalise(self.norm, nn.Dense(128, kernel_init=he)(x), train))
+            return q_head(x, self.num_actions, self.dueling, self.num_atoms, self.noisy,
+                          fractions, self.embedding_dim)
 
-    catalog.MinAtarQNetwork = InputOver255
+    return Changed
 
 
-CHANGES = {"input-255": input_255}
+def apply(changes: list[str]) -> None:
+    """Every MinAtar CNN built from here on is ``network(changes)``."""
+    from qlearn.networks import catalog
+
+    catalog.MinAtarQNetwork = network(changes)
+
+
+CHANGES = ("input-255", "he-normal")
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--change", required=True, choices=sorted(CHANGES))
+    parser.add_argument("--change", required=True, nargs="+", choices=CHANGES)
     parser.add_argument("--jobs", nargs="+", required=True,
                         help="suite jobs, game__algo (minatar_suite.py --list)")
     args = parser.parse_args(argv)
     for job in args.jobs:
         minatar_suite.split_job(job)  # an unknown job: one line, before anything trains
-    CHANGES[args.change]()
-    folder = DIAGNOSTICS / args.change
+    changes = [c for c in CHANGES if c in args.change]
+    apply(changes)
+    folder = DIAGNOSTICS / "+".join(changes)
     folder.mkdir(parents=True, exist_ok=True)
     status = 0
     for job in args.jobs:
         if (folder / f"{job}.jsonl").exists():
             print(json.dumps({"job": job, "skipped": "result file exists"}), flush=True)
             continue
-        command = f"python benchmarks/minatar_diagnose.py --change {args.change} --jobs {job}"
+        command = (f"python benchmarks/minatar_diagnose.py --change {' '.join(changes)} "
+                   f"--jobs {job}")
         status = status or minatar_suite.run_job(job, folder, minatar_suite.TOTAL_STEPS,
                                                  minatar_suite.SEEDS, command)
     return status

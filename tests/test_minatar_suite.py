@@ -194,7 +194,7 @@ def test_the_input_255_diagnosis_changes_only_the_networks_input(monkeypatch, ca
     with pytest.raises(SystemExit, match="unknown job 'Pong__pqn'"):
         diagnose.main(["--change", "input-255", "--jobs", "Pong__pqn"])
     assert catalog.make_network("minatar_cnn", 5, ()).__class__ is type(plain)
-    diagnose.input_255()
+    diagnose.apply(["input-255"])
     scaled = catalog.make_network("minatar_cnn", 5, (), norm="layer_norm")
     obs = jax.random.uniform(jax.random.PRNGKey(1), (3, 10, 10, 4)) < 0.3
     params = plain.init(jax.random.PRNGKey(0), obs)
@@ -203,3 +203,28 @@ def test_the_input_255_diagnosis_changes_only_the_networks_input(monkeypatch, ca
     expected = plain.apply(params, obs.astype(jnp.float32) / 255.0)
     assert jnp.allclose(scaled.apply(params, obs), expected, atol=1e-6)
     assert not jnp.allclose(scaled.apply(params, obs), plain.apply(params, obs), atol=1e-3)
+
+
+def test_the_he_normal_diagnosis_is_the_same_function_with_other_initial_weights():
+    """he-normal: nn.Conv and nn.Dense with He-normal kernels, the same function as qlearn's
+    network given the same weights; its initial kernels are sqrt(2) times LeCun's spread."""
+    import jax
+    import jax.numpy as jnp
+
+    from qlearn.networks import catalog
+
+    spec = importlib.util.spec_from_file_location("minatar_diagnose",
+                                                  ROOT / "benchmarks" / "minatar_diagnose.py")
+    diagnose = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(diagnose)
+    plain = catalog.make_network("minatar_cnn", 5, (), norm="layer_norm")
+    he = diagnose.network(["he-normal"])(num_actions=5, norm="layer_norm")
+    obs = jax.random.uniform(jax.random.PRNGKey(1), (3, 10, 10, 4)) < 0.3
+    ours, theirs = plain.init(jax.random.PRNGKey(0), obs), he.init(jax.random.PRNGKey(0), obs)
+    renamed = {"params": {"Conv_0": ours["params"]["PatchConv_0"],
+                          **{k: v for k, v in ours["params"].items() if k != "PatchConv_0"}}}
+    assert jax.tree_util.tree_structure(renamed) == jax.tree_util.tree_structure(theirs)
+    assert jnp.allclose(he.apply(renamed, obs), plain.apply(ours, obs), atol=1e-5)
+    ratio = jnp.std(theirs["params"]["Dense_0"]["kernel"]) / \
+        jnp.std(ours["params"]["Dense_0"]["kernel"])
+    assert 1.3 < float(ratio) < 1.53  # sqrt(2), up to the draws
