@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -78,6 +79,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--jobs", nargs="+", required=True,
                         help="suite jobs, game__algo (minatar_suite.py --list)")
     args = parser.parse_args(argv)
+    # qlearn's program cache finds a traced program by the configs and qlearn's source
+    # files, not by a class swapped in at run time: a changed network neither reads nor
+    # writes it (nor JAX's compilation cache, which the same folder holds)
+    os.environ["QLEARN_CACHE_DIR"] = ""
     for job in args.jobs:
         minatar_suite.split_job(job)  # an unknown job: one line, before anything trains
     changes = [c for c in CHANGES if c in args.change]

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -190,10 +191,13 @@ def test_the_input_255_diagnosis_changes_only_the_networks_input(monkeypatch, ca
     diagnose = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(diagnose)
     monkeypatch.setattr(catalog, "MinAtarQNetwork", catalog.MinAtarQNetwork)  # restored after
+    monkeypatch.setenv("QLEARN_CACHE_DIR", "/somewhere")
     plain = catalog.make_network("minatar_cnn", 5, (), norm="layer_norm")
     with pytest.raises(SystemExit, match="unknown job 'Pong__pqn'"):
         diagnose.main(["--change", "input-255", "--jobs", "Pong__pqn"])
     assert catalog.make_network("minatar_cnn", 5, ()).__class__ is type(plain)
+    # the program cache keys on configs and source files, not on a swapped class: off
+    assert os.environ["QLEARN_CACHE_DIR"] == ""
     diagnose.apply(["input-255"])
     scaled = catalog.make_network("minatar_cnn", 5, (), norm="layer_norm")
     obs = jax.random.uniform(jax.random.PRNGKey(1), (3, 10, 10, 4)) < 0.3
