@@ -1,5 +1,7 @@
+import importlib.util
 import os
 import tempfile
+from pathlib import Path
 
 import pytest
 
@@ -12,6 +14,15 @@ os.environ["QLEARN_CACHE_DIR"] = _CACHE
 enable_compilation_cache(_CACHE)
 
 TIERS = ("unit", "edge", "learning")
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def load_benchmark(name: str):
+    """The module ``benchmarks/<name>.py`` (benchmarks are scripts, not a package)."""
+    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def pytest_collection_modifyitems(session, config, items):

@@ -3,25 +3,19 @@ figures built from hand-made ones, job selection, and the configs its jobs resol
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 from pathlib import Path
 
 import pytest
+from conftest import load_benchmark
 
 pytestmark = pytest.mark.unit
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
 def suite():
-    spec = importlib.util.spec_from_file_location("minatar_suite",
-                                                  ROOT / "benchmarks" / "minatar_suite.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("minatar_suite")
 
 
 def _rows(finals, steps=(50_000, 100_000)):
@@ -116,10 +110,7 @@ def test_the_peers_test_curves_come_from_its_wandb_log(tmp_path, monkeypatch):
     each seed's metrics under rng<first word of its key>/, the last test repeated between
     tests): each seed gets the rows of the updates that ran a test, in order."""
     wandb = pytest.importorskip("wandb")
-    spec = importlib.util.spec_from_file_location("pqn_minatar",
-                                                  ROOT / "benchmarks" / "pqn_minatar.py")
-    peer = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(peer)
+    peer = load_benchmark("pqn_minatar")
     monkeypatch.setenv("WANDB_SILENT", "true")
     config = {"TOTAL_TIMESTEPS": 40 * 64, "NUM_STEPS": 8, "NUM_ENVS": 8, "TEST_INTERVAL": 0.25}
     keys = [17, 4_000_000_000]  # 40 updates, a test every 10
@@ -132,6 +123,7 @@ def test_the_peers_test_curves_come_from_its_wandb_log(tmp_path, monkeypatch):
                         f"rng{key}/test/returned_episode_returns": tested + seed / 10})
         run.log(row, step=update)
     run.finish()
+    wandb.teardown()  # the process's W&B state back to none, for later tests
     curves = peer.peer_test_curves(str(tmp_path / "wandb"), keys, config)
     assert curves == [[[640 * k, 10.0 * k] for k in (1, 2, 3, 4)],
                       [[640 * k, pytest.approx(10.0 * k + 0.1)] for k in (1, 2, 3, 4)]]
@@ -186,10 +178,7 @@ def test_the_input_255_diagnosis_changes_only_the_networks_input(monkeypatch, ca
 
     from qlearn.networks import catalog
 
-    spec = importlib.util.spec_from_file_location("minatar_diagnose",
-                                                  ROOT / "benchmarks" / "minatar_diagnose.py")
-    diagnose = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(diagnose)
+    diagnose = load_benchmark("minatar_diagnose")
     monkeypatch.setattr(catalog, "MinAtarQNetwork", catalog.MinAtarQNetwork)  # restored after
     monkeypatch.setenv("QLEARN_CACHE_DIR", "/somewhere")
     plain = catalog.make_network("minatar_cnn", 5, (), norm="layer_norm")
@@ -217,10 +206,7 @@ def test_the_he_normal_diagnosis_is_the_same_function_with_other_initial_weights
 
     from qlearn.networks import catalog
 
-    spec = importlib.util.spec_from_file_location("minatar_diagnose",
-                                                  ROOT / "benchmarks" / "minatar_diagnose.py")
-    diagnose = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(diagnose)
+    diagnose = load_benchmark("minatar_diagnose")
     plain = catalog.make_network("minatar_cnn", 5, (), norm="layer_norm")
     he = diagnose.network(["he-normal"])(num_actions=5, norm="layer_norm")
     obs = jax.random.uniform(jax.random.PRNGKey(1), (3, 10, 10, 4)) < 0.3

@@ -7,7 +7,6 @@ names refused in one line; no tracker library imported unless asked for."""
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
 import math
 import os
@@ -26,7 +25,8 @@ from qlearn.errors import ConfigError
 from qlearn.experiment import trackers
 from qlearn.experiment.run_folder import METRIC_COLUMNS, RunWriter
 
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import load_benchmark
+
 SHORT = dict(total_steps=1500, eval_period=500, checkpoint_period=500)
 
 
@@ -214,10 +214,7 @@ def test_the_cli_takes_a_tracker_by_its_import_path(run_cli, tmp_path):
 # ----- W&B and MLflow, offline, read back ------------------------------------------------
 def _wandb_history(run_dir: Path) -> tuple[set, list[dict]]:
     """(the run ids, every logged row) of the W&B files of a run folder."""
-    spec = importlib.util.spec_from_file_location("wandb_file",
-                                                  ROOT / "benchmarks" / "wandb_file.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_benchmark("wandb_file")
     return module.history(run_dir / "wandb")
 
 
