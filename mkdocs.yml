@@ -130,6 +130,7 @@ nav:
       - Current figures: benchmarks.md
       - How they moved: benchmarks-history.md
       - MinAtar suite: results/minatar.md
+      - Rainbow ablation: results/rainbow_ablation.md
   - API reference:
       - qlearn.api: reference/api.md
       - Configs: reference/configs.md

@@ -18,6 +18,26 @@ import numpy as np
 
 from qlearn.diagnostics.statistics import bootstrap_interval, iqm
 
+SUITE_INTRO = (
+    "Five MinAtar games (gymnax ids) x algorithms, each at its preset's settings "
+    "(sticky actions and evaluation epsilon as the preset has them, shown per row), "
+    "seeds vmapped in one program, 20 greedy evaluations per run (every 50k env "
+    "steps of the suite's 1M); the final return of a seed is the mean return of its "
+    "last evaluation. IQM and its 95% percentile-bootstrap interval are over seeds "
+    "(`qlearn.diagnostics.statistics`). Wall seconds are one job's process, "
+    "imports and compiling included, summed over resumes. Reproduce with "
+    "`python benchmarks/minatar_suite.py` (the jobs without a result file), then "
+    "`python benchmarks/minatar_suite.py --report`. The purejaxql rows are their "
+    "`pqn_minatar.py` with its own MinAtar config (the one qlearn's `pqn-minatar` "
+    "preset copies), 3 vmapped seeds at the same budget, run unmodified by "
+    "`python benchmarks/pqn_minatar.py --suite`. Their final return is the greedy "
+    "return (32 episodes) of each seed's saved parameters, evaluated as qlearn's "
+    "are; their curve (dashed) is their script's own test during training, read "
+    "from its W&B offline log: the mean return of the episodes that 128 greedy envs "
+    "end within the game's step limit, which counts short episodes more often than "
+    "long ones, so it is not the same measure as the final point. A row's commit is "
+    "the code that ran: qlearn's for qlearn's rows, purejaxql's for theirs.")
+
 
 def read_result(path: Path) -> dict:
     """A result file: {"header": {...}, "seeds": [{"seed", "curve", "final_return"}]}."""
@@ -137,30 +157,13 @@ def game_table(found: dict, algos) -> list[str]:
 
 
 def markdown(summary: dict, algos, figure_paths: dict, doc: Path,
-             findings: dict | None = None) -> str:
+             findings: dict | None = None, title: str = "MinAtar suite",
+             intro: str = SUITE_INTRO) -> str:
     """The whole page; ``figure_paths``: game -> PNG written (linked relative to doc);
     ``findings``: game -> what its table shows, read (Markdown, below its figure)."""
     findings = findings or {}
     reference = summary["reference"]
-    out = ["# MinAtar suite", "",
-           "Five MinAtar games (gymnax ids) x algorithms, each at its preset's settings "
-           "(sticky actions and evaluation epsilon as the preset has them, shown per row), "
-           "seeds vmapped in one program, 20 greedy evaluations per run (every 50k env "
-           "steps of the suite's 1M); the final return of a seed is the mean return of its "
-           "last evaluation. IQM and "
-           "its 95% percentile-bootstrap interval are over seeds "
-           "(`qlearn.diagnostics.statistics`). Wall seconds are one job's process, "
-           "imports and compiling included, summed over resumes. Reproduce with "
-           "`python benchmarks/minatar_suite.py` (the jobs without a result file), then "
-           "`python benchmarks/minatar_suite.py --report`. The purejaxql rows are their "
-           "`pqn_minatar.py` with its own MinAtar config (the one qlearn's `pqn-minatar` "
-           "preset copies), 3 vmapped seeds at the same budget, run unmodified by "
-           "`python benchmarks/pqn_minatar.py --suite`. Their final return is the greedy "
-           "return (32 episodes) of each seed's saved parameters, evaluated as qlearn's "
-           "are; their curve (dashed) is their script's own test during training, read "
-           "from its W&B offline log: the mean return of the episodes that 128 greedy envs "
-           "end within the game's step limit, which counts short episodes more often than "
-           "long ones, so it is not the same measure as the final point.", ""]
+    out = [f"# {title}", "", intro, ""]
     for game, found in summary["games"].items():
         out += [f"## {game}", "", *game_table(found, algos), ""]
         if game in figure_paths:
@@ -199,14 +202,17 @@ def markdown(summary: dict, algos, figure_paths: dict, doc: Path,
 
 
 def write(results_dir: Path, doc: Path, figures: Path, games, algos,
-          reference: str = "dqn") -> dict:
-    """Write the page ``doc`` and a PNG per game with results under ``figures``; a game's
-    findings (what its results show, and why) are ``results_dir/findings/<game>.md``."""
+          reference: str = "dqn", title: str = "MinAtar suite", intro: str = SUITE_INTRO,
+          name: str = "minatar") -> dict:
+    """Write the page ``doc`` and a PNG per game with results under ``figures``
+    (``<name>_<game>.png``); a game's findings (what its results show, and why) are
+    ``results_dir/findings/<name>/<game>.md``, the suite's ``results_dir/findings/``."""
     summary = summarise(results_dir, games, algos, reference)
+    notes = Path(results_dir) / "findings" / ("" if name == "minatar" else name)
     findings = {game: path.read_text() for game in games
-                if (path := Path(results_dir) / "findings" / f"{game}.md").exists()}
-    paths = {game: figure(game, found, Path(figures) / f"minatar_{game}.png", algos)
+                if (path := notes / f"{game}.md").exists()}
+    paths = {game: figure(game, found, Path(figures) / f"{name}_{game}.png", algos)
              for game, found in summary["games"].items() if found}
     Path(doc).parent.mkdir(parents=True, exist_ok=True)
-    Path(doc).write_text(markdown(summary, algos, paths, doc, findings))
+    Path(doc).write_text(markdown(summary, algos, paths, doc, findings, title, intro))
     return summary

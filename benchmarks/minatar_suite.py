@@ -21,7 +21,9 @@ resumed processes (work redone after a kill is not counted). SIGTERM or SIGINT s
 running job at its next chunk with a checkpoint. Progress: one JSON line per evaluation.
 
 A new algorithm is one entry of ``ALGOS``: its qlearn algorithm name and a preset of
-``qlearn.presets`` whose values are that algorithm's config fields.
+``qlearn.presets`` whose values are that algorithm's config fields. Rainbow's ablation
+(``ABLATION``, run by ``benchmarks/rainbow.py``) adds "dqn+<part>" jobs: the DQN preset
+with one part of rainbow-minatar's, in the same folder and files.
 """
 
 from __future__ import annotations
@@ -51,6 +53,20 @@ ALGOS = {
     "qr_dqn": dict(algo="qr_dqn", preset="qr-dqn-minatar"),
     "iqn": dict(algo="iqn", preset="iqn-minatar"),
 }
+# Rainbow's ablation (``benchmarks/rainbow.py``): one part of rainbow-minatar's at a time
+# on top of the DQN preset; "dqn+<part>" jobs in the same folder, files and runner. The
+# values are read from the preset when a job resolves (``part_options``).
+PARTS = {
+    "double": ("double_q",),
+    "dueling": ("dueling",),
+    "per": ("prioritized_replay", "priority_exponent", "importance_exponent_start",
+            "importance_exponent_end"),
+    "n_step": ("n_step",),
+    "c51": ("distributional", "num_atoms", "v_min", "v_max"),
+    "noisy": ("noisy_nets", "noisy_sigma0", "epsilon_start", "epsilon_end",
+              "epsilon_schedule"),  # noisy nets explore by noise alone: epsilon 0
+}
+ABLATION = {f"dqn+{part}": dict(algo="dqn", preset="minatar", part=part) for part in PARTS}
 # other libraries' rows of the same tables (their result files are written by their own
 # benchmark: purejaxql's pqn_minatar.py at this budget, ``pqn_minatar.py --suite``)
 PEERS = ("purejaxql",)
@@ -75,10 +91,24 @@ def job_names() -> list[str]:
 def split_job(job: str) -> tuple[str, str]:
     """(game, algo) of a job name; SystemExit naming the allowed ones otherwise."""
     game, _, algo = job.partition("__")
-    if game not in GAMES or algo not in ALGOS:
+    if game not in GAMES or algo not in {**ALGOS, **ABLATION}:
         raise SystemExit(f"minatar_suite: unknown job {job!r}; allowed: game__algo with "
-                         f"game in {', '.join(GAMES)} and algo in {', '.join(ALGOS)}")
+                         f"game in {', '.join(GAMES)} and algo in "
+                         f"{', '.join([*ALGOS, *ABLATION])}")
     return game, algo
+
+
+def entry_of(algo: str) -> dict:
+    """The suite's entry of an algorithm name, an ablation's "dqn+<part>" included."""
+    return {**ALGOS, **ABLATION}[algo]
+
+
+def part_options(part: str) -> dict:
+    """The agent fields of one part of Rainbow, with rainbow-minatar's values."""
+    from qlearn.presets import PRESETS
+
+    rainbow = PRESETS["rainbow-minatar"]["agent"]
+    return {name: rainbow[name] for name in PARTS[part]}
 
 
 def resolve(game: str, algo: str, total_steps: int, seeds: int):
@@ -87,9 +117,11 @@ def resolve(game: str, algo: str, total_steps: int, seeds: int):
     shorter than the suite's keeps its number of evaluations and checkpoints)."""
     from qlearn.api import make_configs
 
-    entry = ALGOS[algo]
+    entry = entry_of(algo)
+    options = part_options(entry["part"]) if "part" in entry else {}
     scale = min(1.0, total_steps / TOTAL_STEPS)  # a shorter run: as many evals, checkpoints
     return make_configs(entry["algo"], preset=entry["preset"], env=game, num_seeds=seeds,
+                        **options,
                         total_steps=total_steps, eval_period=max(1, int(EVAL_PERIOD * scale)),
                         num_eval_episodes=EVAL_EPISODES, keep_checkpoints=KEEP_CHECKPOINTS,
                         checkpoint_period=max(1, int(CHECKPOINT_PERIOD * scale)))
@@ -121,6 +153,7 @@ def machine() -> dict:
 def settings(agent_config, train_config, entry: dict) -> dict:
     """The resolved settings a result file records."""
     return {"algo": entry["algo"], "preset": train_config.preset, "env": train_config.env,
+            **({"rainbow_part": entry["part"]} if "part" in entry else {}),
             "total_steps": train_config.total_steps, "num_seeds": train_config.num_seeds,
             "num_envs": train_config.num_envs, "eval_period": train_config.eval_period,
             "num_eval_episodes": train_config.num_eval_episodes,
@@ -208,7 +241,7 @@ def run_job(job: str, results_dir: Path, total_steps: int, seeds: int, command: 
                                               round(os.getloadavg()[0], 2)},
               "wall_s": max(r["wall_s"] for r in rows), "resumed": resumed and not finished,
               "final_step": int(max(r["step"] for r in rows)), "run_dir": str(run_dir),
-              "settings": settings(agent_config, train_config, ALGOS[algo])}
+              "settings": settings(agent_config, train_config, entry_of(algo))}
     write_result(results_dir / f"{job}.jsonl", header, rows)
     finals = [line["final_return"] for line in seed_lines(rows)]
     print(json.dumps({"job": job, "done": str(results_dir / f"{job}.jsonl"),
@@ -259,9 +292,39 @@ def run_jobs(jobs: list[str], results_dir: Path, total_steps: int, seeds: int,
     return status
 
 
-def print_list(results_dir: Path) -> None:
-    for job in job_names():
+def print_list(results_dir: Path, jobs: list[str] | None = None) -> None:
+    for job in jobs or job_names():
         print(json.dumps({"job": job, "status": job_status(job, results_dir)}))
+
+
+def add_run_options(parser: argparse.ArgumentParser) -> None:
+    """The options a suite-style front end shares (this one, ``rainbow.py``)."""
+    parser.add_argument("--list", action="store_true", help="show which jobs are done")
+    parser.add_argument("--report", action="store_true", help="write the results page")
+    parser.add_argument("--results-dir", type=Path, default=RESULTS)
+    parser.add_argument("--total-steps", type=int, default=TOTAL_STEPS,
+                        help="env steps per job (a smoke test; needs --results-dir)")
+    parser.add_argument("--seeds", type=int, default=SEEDS,
+                        help="seeds per job (a smoke test; needs --results-dir)")
+
+
+def checked_results_dir(parser: argparse.ArgumentParser, args) -> tuple[Path, bool]:
+    """(the results folder, whether it is the suite's own); a smoke run's settings never
+    land in the suite's folder."""
+    results_dir = args.results_dir.resolve()
+    real = results_dir == RESULTS.resolve()
+    if real and (args.total_steps, args.seeds) != (TOTAL_STEPS, SEEDS):
+        parser.error("--total-steps and --seeds other than the suite's need a "
+                     "--results-dir of their own")
+    return results_dir, real
+
+
+def command_line(argv) -> str:
+    """The shell command that reruns this process (cwd and PYTHONPATH included)."""
+    prefix = f"PYTHONPATH={shlex.quote(os.environ['PYTHONPATH'])} " \
+        if os.environ.get("PYTHONPATH") else ""
+    return f"cd {shlex.quote(os.getcwd())} && {prefix}" + shlex.join(
+        [sys.executable, sys.argv[0], *(argv if argv is not None else sys.argv[1:])])
 
 
 def write_report(results_dir: Path = RESULTS, doc: Path = DOC,
@@ -275,24 +338,14 @@ def write_report(results_dir: Path = RESULTS, doc: Path = DOC,
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--jobs", default="", help="comma-separated game__algo (default: all)")
-    parser.add_argument("--list", action="store_true", help="show which jobs are done")
-    parser.add_argument("--report", action="store_true", help="write the results page")
-    parser.add_argument("--results-dir", type=Path, default=RESULTS)
-    parser.add_argument("--total-steps", type=int, default=TOTAL_STEPS,
-                        help="env steps per job (a smoke test; needs --results-dir)")
-    parser.add_argument("--seeds", type=int, default=SEEDS,
-                        help="seeds per job (a smoke test; needs --results-dir)")
+    add_run_options(parser)
     parser.add_argument("--doc", type=Path, default=None,
                         help="results page (default: docs/results/minatar.md for the "
                              "suite's folder, else RESULTS_DIR/minatar.md)")
     parser.add_argument("--run-job", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--command", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    results_dir = args.results_dir.resolve()
-    real = results_dir == RESULTS.resolve()
-    if real and (args.total_steps, args.seeds) != (TOTAL_STEPS, SEEDS):
-        parser.error("--total-steps and --seeds other than the suite's need a "
-                     "--results-dir of their own")
+    results_dir, real = checked_results_dir(parser, args)
     if args.run_job:
         return run_job(args.run_job, results_dir, args.total_steps, args.seeds,
                        args.command or "")
@@ -309,11 +362,7 @@ def main(argv=None) -> int:
     for job in jobs:
         split_job(job)
     results_dir.mkdir(parents=True, exist_ok=True)
-    prefix = f"PYTHONPATH={shlex.quote(os.environ['PYTHONPATH'])} " \
-        if os.environ.get("PYTHONPATH") else ""
-    command = f"cd {shlex.quote(os.getcwd())} && {prefix}" + shlex.join(
-        [sys.executable, sys.argv[0], *(argv if argv is not None else sys.argv[1:])])
-    return run_jobs(jobs, results_dir, args.total_steps, args.seeds, command)
+    return run_jobs(jobs, results_dir, args.total_steps, args.seeds, command_line(argv))
 
 
 if __name__ == "__main__":
