@@ -16,9 +16,12 @@ Changes:
   Flax's ``nn.Conv``, the same function as qlearn's ``PatchConv``.
 
 Several changes apply together (``--change input-255 he-normal``: purejaxql's network;
-the folder is named ``input-255+he-normal``).
+the folder is named ``input-255+he-normal``). ``--set FIELD=VALUE`` changes a field of the
+job's agent config instead (``--set train_period=4``: DQN's preset with rainbow-minatar's
+update schedule; folder ``train_period=4``), alone or beside network changes.
 
     python benchmarks/minatar_diagnose.py --change input-255 --jobs Asterix-MinAtar__pqn
+    python benchmarks/minatar_diagnose.py --set train_period=4 --jobs Breakout-MinAtar__dqn
 """
 
 from __future__ import annotations
@@ -73,31 +76,67 @@ def apply(changes: list[str]) -> None:
 CHANGES = ("input-255", "he-normal")
 
 
+def field_value(text: str):
+    """A ``--set`` value: a JSON number, true/false or null, else the text itself."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def parse_sets(parser: argparse.ArgumentParser, items: list[str]) -> dict:
+    """``--set`` items FIELD=VALUE as {field: value} (a one-line error otherwise)."""
+    sets = {}
+    for item in items:
+        name, equals, value = item.partition("=")
+        if not equals or not name:
+            parser.error(f"--set {item!r}: expected FIELD=VALUE, e.g. train_period=4")
+        sets[name] = field_value(value)
+    return sets
+
+
 def main(argv: list[str] | None = None) -> int:
+    from qlearn.errors import ConfigError
+
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--change", required=True, nargs="+", choices=CHANGES)
+    parser.add_argument("--change", nargs="+", default=[], choices=CHANGES,
+                        help="network changes")
+    parser.add_argument("--set", nargs="+", default=[], metavar="FIELD=VALUE",
+                        help="agent config fields changed (e.g. train_period=4)")
     parser.add_argument("--jobs", nargs="+", required=True,
                         help="suite jobs, game__algo (minatar_suite.py --list)")
     args = parser.parse_args(argv)
-    # qlearn's program cache finds a traced program by the configs and qlearn's source
-    # files, not by a class swapped in at run time: a changed network neither reads nor
-    # writes it (nor JAX's compilation cache, which the same folder holds)
-    os.environ["QLEARN_CACHE_DIR"] = ""
-    for job in args.jobs:
-        minatar_suite.split_job(job)  # an unknown job: one line, before anything trains
+    if not args.change and not args.set:
+        parser.error("nothing to change: give --change, --set or both")
+    sets = parse_sets(parser, args.set)
     changes = [c for c in CHANGES if c in args.change]
-    apply(changes)
-    folder = DIAGNOSTICS / "+".join(changes)
+    if changes:
+        # qlearn's program cache finds a traced program by the configs and qlearn's
+        # source files, not by a class swapped in at run time: a changed network neither
+        # reads nor writes it (nor JAX's compilation cache, which the same folder holds)
+        os.environ["QLEARN_CACHE_DIR"] = ""
+    for job in args.jobs:  # an unknown job or field: one line, before anything trains
+        game, algo = minatar_suite.split_job(job)
+        try:
+            minatar_suite.resolve(game, algo, minatar_suite.TOTAL_STEPS, minatar_suite.SEEDS,
+                                  sets)
+        except ConfigError as error:
+            parser.error(f"--set on {job}: {error}")
+    if changes:
+        apply(changes)
+    name = "+".join([*changes, *(f"{field}={value}" for field, value in sets.items())])
+    folder = DIAGNOSTICS / name
     folder.mkdir(parents=True, exist_ok=True)
     status = 0
     for job in args.jobs:
         if (folder / f"{job}.jsonl").exists():
             print(json.dumps({"job": job, "skipped": "result file exists"}), flush=True)
             continue
-        command = (f"python benchmarks/minatar_diagnose.py --change {' '.join(changes)} "
-                   f"--jobs {job}")
+        command = "python benchmarks/minatar_diagnose.py" + \
+            (f" --change {' '.join(changes)}" if changes else "") + \
+            (f" --set {' '.join(args.set)}" if sets else "") + f" --jobs {job}"
         status = status or minatar_suite.run_job(job, folder, minatar_suite.TOTAL_STEPS,
-                                                 minatar_suite.SEEDS, command)
+                                                 minatar_suite.SEEDS, command, sets)
     return status
 
 

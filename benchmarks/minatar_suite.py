@@ -78,6 +78,9 @@ EVAL_EPISODES = 32
 # two checkpoints kept (a DQN checkpoint holds the 100k replay of every seed)
 CHECKPOINT_PERIOD = 100_000
 KEEP_CHECKPOINTS = 2
+# the run settings every job takes from the suite (``resolve``), never from a diagnosis
+SUITE_FIELDS = ("env", "preset", "num_seeds", "total_steps", "eval_period",
+                "num_eval_episodes", "keep_checkpoints", "checkpoint_period")
 RESULTS = ROOT / "benchmarks" / "results" / "minatar"
 DOC = ROOT / "docs" / "results" / "minatar.md"
 FIGURES = ROOT / "docs" / "results" / "figures"
@@ -111,14 +114,21 @@ def part_options(part: str) -> dict:
     return {name: rainbow[name] for name in PARTS[part]}
 
 
-def resolve(game: str, algo: str, total_steps: int, seeds: int):
+def resolve(game: str, algo: str, total_steps: int, seeds: int, options: dict | None = None):
     """(agent config, TrainConfig) of a job: the preset's values (the preset names its
-    algorithm), then the suite's length, seeds, evaluation and checkpointing (a run
-    shorter than the suite's keeps its number of evaluations and checkpoints)."""
+    algorithm), an ablation's part, ``options`` (agent fields a diagnosis changes), then
+    the suite's length, seeds, evaluation and checkpointing (a run shorter than the
+    suite's keeps its number of evaluations and checkpoints)."""
     from qlearn.api import make_configs
 
+    from qlearn.errors import ConfigError
+
+    owned = sorted(set(options or {}) & set(SUITE_FIELDS))
+    if owned:
+        raise ConfigError(owned[0], (options or {})[owned[0]], "is set by the suite for "
+                          f"every job ({', '.join(SUITE_FIELDS)}); change an agent field")
     entry = entry_of(algo)
-    options = part_options(entry["part"]) if "part" in entry else {}
+    options = {**(part_options(entry["part"]) if "part" in entry else {}), **(options or {})}
     scale = min(1.0, total_steps / TOTAL_STEPS)  # a shorter run: as many evals, checkpoints
     return make_configs(entry["algo"], preset=entry["preset"], env=game, num_seeds=seeds,
                         **options,
@@ -194,9 +204,11 @@ def _same_run(run_dir: Path, agent_config, train_config, algo_name: str) -> bool
                                                           train_config))
 
 
-def run_job(job: str, results_dir: Path, total_steps: int, seeds: int, command: str) -> int:
-    """Train (or resume, or collect a finished run of) one job and write its result file.
-    Returns the process exit status."""
+def run_job(job: str, results_dir: Path, total_steps: int, seeds: int, command: str,
+            options: dict | None = None) -> int:
+    """Train (or resume, or collect a finished run of) one job and write its result file;
+    ``options``: agent fields changed from the job's own (``resolve``). Returns the
+    process exit status."""
     import qlearn
     from qlearn.agents.algorithms import algo_name
     from qlearn.errors import TrainingInterrupted
@@ -205,7 +217,7 @@ def run_job(job: str, results_dir: Path, total_steps: int, seeds: int, command: 
 
     game, algo = split_job(job)
     qlearn.api.enable_compilation_cache()
-    agent_config, train_config = resolve(game, algo, total_steps, seeds)
+    agent_config, train_config = resolve(game, algo, total_steps, seeds, options)
     run_dir = results_dir / "runs" / job
     host = machine()
 
@@ -241,7 +253,8 @@ def run_job(job: str, results_dir: Path, total_steps: int, seeds: int, command: 
                                               round(os.getloadavg()[0], 2)},
               "wall_s": max(r["wall_s"] for r in rows), "resumed": resumed and not finished,
               "final_step": int(max(r["step"] for r in rows)), "run_dir": str(run_dir),
-              "settings": settings(agent_config, train_config, entry_of(algo))}
+              "settings": settings(agent_config, train_config, entry_of(algo)),
+              **({"options": options} if options else {})}
     write_result(results_dir / f"{job}.jsonl", header, rows)
     finals = [line["final_return"] for line in seed_lines(rows)]
     print(json.dumps({"job": job, "done": str(results_dir / f"{job}.jsonl"),

@@ -218,3 +218,37 @@ def test_the_he_normal_diagnosis_is_the_same_function_with_other_initial_weights
     ratio = jnp.std(theirs["params"]["Dense_0"]["kernel"]) / \
         jnp.std(ours["params"]["Dense_0"]["kernel"])
     assert 1.3 < float(ratio) < 1.53  # sqrt(2), up to the draws
+
+
+def test_a_diagnosis_sets_agent_fields_of_the_suites_job(suite, monkeypatch, tmp_path, capsys):
+    """minatar_diagnose.py --set: the job's config with just those fields changed, its
+    own folder named by them; a suite-owned or unknown field and a malformed item are
+    one-line refusals before anything trains."""
+    import dataclasses
+
+    diagnose = load_benchmark("minatar_diagnose")
+    base, train = suite.resolve("Breakout-MinAtar", "dqn", 1_000_000, 3)
+    changed, changed_train = suite.resolve("Breakout-MinAtar", "dqn", 1_000_000, 3,
+                                           {"train_period": 4, "learning_rate": 1e-4})
+    a, b = dataclasses.asdict(base), dataclasses.asdict(changed)
+    assert {k for k in a if a[k] != b[k]} == {"train_period", "learning_rate"}
+    assert (changed.train_period, changed.learning_rate) == (4, 1e-4)
+    assert changed_train == train
+    assert diagnose.field_value("4") == 4 and diagnose.field_value("1e-4") == 1e-4
+    assert diagnose.field_value("true") is True and diagnose.field_value("huber") == "huber"
+
+    monkeypatch.setattr(diagnose, "DIAGNOSTICS", tmp_path)
+    (tmp_path / "train_period=4").mkdir()
+    (tmp_path / "train_period=4" / "Breakout-MinAtar__dqn.jsonl").write_text("{}\n")
+    assert diagnose.main(["--set", "train_period=4", "--jobs", "Breakout-MinAtar__dqn"]) == 0
+    assert json.loads(capsys.readouterr().out) == {"job": "Breakout-MinAtar__dqn",
+                                                   "skipped": "result file exists"}
+    for argv, message in (
+            (["--set", "total_steps=10"], "total_steps=10: is set by the suite"),
+            (["--set", "train_perod=4"], "train_perod=4: unknown option; allowed: adam_eps"),
+            (["--set", "train_period"], "expected FIELD=VALUE"),
+            ([], "nothing to change")):
+        with pytest.raises(SystemExit):
+            diagnose.main([*argv, "--jobs", "Breakout-MinAtar__dqn"])
+        assert message in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["train_period=4"]
