@@ -120,15 +120,15 @@ def resolve(game: str, algo: str, total_steps: int, seeds: int, options: dict | 
     the suite's length, seeds, evaluation and checkpointing (a run shorter than the
     suite's keeps its number of evaluations and checkpoints)."""
     from qlearn.api import make_configs
-
     from qlearn.errors import ConfigError
 
-    owned = sorted(set(options or {}) & set(SUITE_FIELDS))
+    options = dict(options or {})
+    owned = sorted(set(options) & set(SUITE_FIELDS))
     if owned:
-        raise ConfigError(owned[0], (options or {})[owned[0]], "is set by the suite for "
-                          f"every job ({', '.join(SUITE_FIELDS)}); change an agent field")
+        raise ConfigError(owned[0], options[owned[0]], "is set by the suite for every "
+                          f"job ({', '.join(SUITE_FIELDS)}); change an agent field")
     entry = entry_of(algo)
-    options = {**(part_options(entry["part"]) if "part" in entry else {}), **(options or {})}
+    options = {**(part_options(entry["part"]) if "part" in entry else {}), **options}
     scale = min(1.0, total_steps / TOTAL_STEPS)  # a shorter run: as many evals, checkpoints
     return make_configs(entry["algo"], preset=entry["preset"], env=game, num_seeds=seeds,
                         **options,
