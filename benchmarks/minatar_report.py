@@ -203,12 +203,12 @@ def markdown(summary: dict, algos, figure_paths: dict, doc: Path,
 
 def write(results_dir: Path, doc: Path, figures: Path, games, algos,
           reference: str = "dqn", title: str = "MinAtar suite", intro: str = SUITE_INTRO,
-          name: str = "minatar") -> dict:
+          name: str = "minatar", findings_dir: Path | None = None) -> dict:
     """Write the page ``doc`` and a PNG per game with results under ``figures``
     (``<name>_<game>.png``); a game's findings (what its results show, and why) are
-    ``results_dir/findings/<name>/<game>.md``, the suite's ``results_dir/findings/``."""
+    ``<findings_dir>/<game>.md`` (default ``results_dir/findings``)."""
     summary = summarise(results_dir, games, algos, reference)
-    notes = Path(results_dir) / "findings" / ("" if name == "minatar" else name)
+    notes = Path(findings_dir) if findings_dir else Path(results_dir) / "findings"
     findings = {game: path.read_text() for game in games
                 if (path := notes / f"{game}.md").exists()}
     paths = {game: figure(game, found, Path(figures) / f"{name}_{game}.png", algos)

@@ -58,10 +58,12 @@ def split_list(parser: argparse.ArgumentParser, flag: str, value: str, allowed) 
 
 
 def write_report(results_dir: Path, doc: Path, games=GAMES) -> dict:
-    """The ablation's page and figures (``rainbow_<game>.png``) from the result files."""
+    """The ablation's page and figures (``rainbow_<game>.png``) from the result files;
+    a game's findings are ``results_dir/findings/rainbow/<game>.md``."""
     return minatar_report.write(results_dir, doc, doc.parent / "figures", games, VARIANTS,
                                 reference="dqn", title="Rainbow's ablation on MinAtar",
-                                intro=INTRO, name="rainbow")
+                                intro=INTRO, name="rainbow",
+                                findings_dir=results_dir / "findings" / "rainbow")
 
 
 def main(argv=None) -> int:

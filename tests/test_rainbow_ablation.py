@@ -74,6 +74,9 @@ def test_the_ablation_page_from_the_suites_result_files(ablation, tmp_path, caps
     assert status["Breakout-MinAtar__dqn+per"] == "done"
     assert status["SpaceInvaders-MinAtar__dqn+noisy"] == "missing"
 
+    (tmp_path / "findings" / "rainbow").mkdir(parents=True)
+    (tmp_path / "findings" / "Breakout-MinAtar.md").write_text("The suite's finding.\n")
+    (tmp_path / "findings" / "rainbow" / "Breakout-MinAtar.md").write_text("PER's finding.\n")
     assert ablation.main(["--report", "--results-dir", str(tmp_path)]) == 0
     page = (tmp_path / "rainbow_ablation.md").read_text()
     assert page.startswith("# Rainbow's ablation on MinAtar\n")
@@ -82,7 +85,8 @@ def test_the_ablation_page_from_the_suites_result_files(ablation, tmp_path, caps
     # over games, normalised by DQN's IQM (4): rainbow 2.0, dqn+per [0.75, 1, 1.25] -> 1.0
     assert "| rainbow | 2.00 | [2.00, 2.00] | 3 | 1 |" in page
     assert "| dqn+per | 1.00 | [" in page
-    assert "](figures/rainbow_Breakout-MinAtar.png)" in page
+    assert "](figures/rainbow_Breakout-MinAtar.png)\n\nPER's finding.\n" in page
+    assert "The suite's finding." not in page
     assert [p.name for p in (tmp_path / "figures").iterdir()] == ["rainbow_Breakout-MinAtar.png"]
 
 
