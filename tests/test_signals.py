@@ -107,7 +107,7 @@ def test_a_signal_before_a_resumed_runs_first_chunk_keeps_its_checkpoint(
 
 # ----- the command's watchdog -------------------------------------------------------------------
 _STUBBORN = textwrap.dedent("""
-    import sys, time
+    import sys, time, types
     from qlearn.cli import catalog, console
 
     def stubborn(args):  # swallows every KeyboardInterrupt, as a callback of JAX's can
@@ -119,15 +119,19 @@ _STUBBORN = textwrap.dedent("""
                 pass
 
     catalog.HANDLERS["algos"] = stubborn
+    if "half-imported" in sys.argv:  # the signal lands while the driver module imports
+        sys.modules["qlearn.experiment.driver"] = types.ModuleType("qlearn.experiment.driver")
     sys.argv = ["qlearn", "algos"]
     console()
 """)
 
 
-@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
-def test_the_watchdog_ends_a_command_that_swallowed_the_signal(signum):
-    proc = subprocess.Popen([sys.executable, "-c", _STUBBORN], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+@pytest.mark.parametrize("signum, driver_module", [(signal.SIGINT, "not imported"),
+                                                   (signal.SIGTERM, "not imported"),
+                                                   (signal.SIGINT, "half-imported")])
+def test_the_watchdog_ends_a_command_that_swallowed_the_signal(signum, driver_module):
+    proc = subprocess.Popen([sys.executable, "-c", _STUBBORN, driver_module],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         assert proc.stdout.readline().strip() == "ready"
         proc.send_signal(signum)

@@ -204,8 +204,11 @@ def _start_watchdog() -> None:
             if signum not in (signal.SIGINT, signal.SIGTERM):
                 continue
             time.sleep(WATCHDOG_SECONDS)
+            # The driver module may still be importing (no run started yet): then its
+            # function is missing and nothing will stop at a chunk's end.
             driver = sys.modules.get("qlearn.experiment.driver")
-            if driver is None or not driver.stopping_at_chunk_end():
+            stopping = getattr(driver, "stopping_at_chunk_end", None)
+            if stopping is None or not stopping():
                 print("qlearn: interrupted", file=sys.stderr)
                 _exit(128 + signum)
 
