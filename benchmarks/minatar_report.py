@@ -18,14 +18,19 @@ import numpy as np
 
 from qlearn.diagnostics.statistics import bootstrap_interval, iqm
 
+WALL_SECONDS = (
+    "Wall seconds are one job's process, imports and compiling included, summed over "
+    "resumes, on the CPUs listed for it under Machines and commands (a job run beside "
+    "others with `--workers` had its own share of them; wall seconds are comparable "
+    "between rows on the same CPUs).")
+
 SUITE_INTRO = (
     "Five MinAtar games (gymnax ids) x algorithms, each at its preset's settings "
     "(sticky actions and evaluation epsilon as the preset has them, shown per row), "
     "seeds vmapped in one program, 20 greedy evaluations per run (every 50k env "
     "steps of the suite's 1M); the final return of a seed is the mean return of its "
     "last evaluation. IQM and its 95% percentile-bootstrap interval are over seeds "
-    "(`qlearn.diagnostics.statistics`). Wall seconds are one job's process, "
-    "imports and compiling included, summed over resumes. Reproduce with "
+    f"(`qlearn.diagnostics.statistics`). {WALL_SECONDS} Reproduce with "
     "`python benchmarks/minatar_suite.py` (the jobs without a result file), then "
     "`python benchmarks/minatar_suite.py --report`. The purejaxql rows are their "
     "`pqn_minatar.py` with its own MinAtar config (the one qlearn's `pqn-minatar` "
@@ -193,12 +198,18 @@ def markdown(summary: dict, algos, figure_paths: dict, doc: Path,
             host = header.get("machine", {})
             out.append(f"- {header['job']}: commit {header.get('commit', '')[:12]}"
                        f"{' (uncommitted changes)' if header.get('dirty') else ''}, "
-                       f"{host.get('platform', '?')}, {host.get('cpu_count', '?')} CPUs, "
+                       f"{host.get('platform', '?')}, {_cpus(host)}, "
                        f"jax {host.get('jax', '?')} on {host.get('device', '?')}; "
                        f"`{header.get('command', '')}`")
     missing = summary["missing"]
     out += ["", "## Not run yet", "", ", ".join(missing) if missing else "none", ""]
     return "\n".join(out)
+
+
+def _cpus(host: dict) -> str:
+    """"2 CPUs", or "1 of 2 CPUs" for a job pinned to a share of them."""
+    usable, count = host.get("cpus_usable"), host.get("cpu_count", "?")
+    return f"{usable} of {count} CPUs" if usable not in (None, count) else f"{count} CPUs"
 
 
 def write(results_dir: Path, doc: Path, figures: Path, games, algos,

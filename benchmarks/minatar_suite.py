@@ -3,6 +3,7 @@
     python benchmarks/minatar_suite.py --list                 # which jobs are done / missing
     python benchmarks/minatar_suite.py                        # run every missing job
     python benchmarks/minatar_suite.py --jobs Breakout-MinAtar__pqn,Breakout-MinAtar__dqn
+    python benchmarks/minatar_suite.py --workers 2            # two jobs at once, a core each
     python benchmarks/minatar_suite.py --report               # docs/results/minatar.md
     python benchmarks/minatar_suite.py --total-steps 20000 --seeds 2 \\
         --jobs Breakout-MinAtar__dqn --results-dir /tmp/minatar-smoke       # a smoke run
@@ -15,10 +16,14 @@ a header line (commit, command, machine, wall seconds, resolved settings), then 
 per seed with its evaluation curve [[step, mean return], ...] and its final return. Only
 jobs without a result file run; a run folder left by a killed job is resumed
 (``qlearn.resume``), one holding other settings is refused. Each job runs in a process of
-its own, one at a time, so its wall seconds are its own: qlearn's ``wall_s`` of the last
+its own, one at a time; with ``--workers N``, N at a time, each pinned to its own share of
+the usable CPUs (a one-CPU share also turns XLA's multi-threaded Eigen off), which on a
+small CPU gets more env steps per hour out of the machine than one job spread over every
+core: small vmapped networks do not keep many cores busy. Either way a job's wall seconds
+are its own, on the CPUs it had (its header records them): qlearn's ``wall_s`` of the last
 evaluation, from process start (imports and compiling included) to the end, summed over
 resumed processes (work redone after a kill is not counted). SIGTERM or SIGINT stops the
-running job at its next chunk with a checkpoint. Progress: one JSON line per evaluation.
+running jobs at their next chunk with a checkpoint. Progress: one JSON line per evaluation.
 
 A new algorithm is one entry of ``ALGOS``: its qlearn algorithm name and a preset of
 ``qlearn.presets`` whose values are that algorithm's config fields. Rainbow's ablation
@@ -37,6 +42,7 @@ import shlex
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -154,6 +160,7 @@ def machine() -> dict:
     device = jax.devices()[0]
     return {"platform": platform.platform(), "python": platform.python_version(),
             "cpu_count": os.cpu_count(), "cpus_usable": len(os.sched_getaffinity(0)),
+            "xla_flags": os.environ.get("XLA_FLAGS", ""),
             "jax": jax.__version__, "jax_backend": jax.default_backend(),
             "device": f"{device.platform}:{device.device_kind}",
             "load_avg_start": round(os.getloadavg()[0], 2),
@@ -269,39 +276,67 @@ def job_status(job: str, results_dir: Path) -> str:
     return "partial" if (results_dir / "runs" / job / "config.json").exists() else "missing"
 
 
-def run_jobs(jobs: list[str], results_dir: Path, total_steps: int, seeds: int,
-             command: str) -> int:
-    """Each job without a result file, in order, each in a fresh process (one at a
-    time); SIGTERM/SIGINT is passed on to the running job as SIGTERM (it checkpoints
-    and stops) and no later job starts. Returns 0 when every job ended well."""
-    stopping, child = [], [None]
+def worker_cpus(workers: int) -> list[list[int]]:
+    """The usable CPUs in ``workers`` contiguous shares, one per concurrent job."""
+    cpus = sorted(os.sched_getaffinity(0))
+    if not 1 <= workers <= len(cpus):
+        raise ValueError(f"--workers {workers}: between 1 and this machine's "
+                         f"{len(cpus)} usable CPUs")
+    return [cpus[i * len(cpus) // workers:(i + 1) * len(cpus) // workers]
+            for i in range(workers)]
 
-    def forward(signum, _frame):
-        stopping.append(signum)
-        if child[0] is not None and child[0].poll() is None:
-            child[0].send_signal(signal.SIGTERM)
 
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, forward)
-    env = dict(os.environ)  # the jobs import the qlearn this process would (cwd-proof)
+def job_env(cpus: list[int] | None) -> dict:
+    """A job's environment: the qlearn this process would import (PYTHONPATH made
+    cwd-proof) and, on a one-CPU share, XLA's Eigen kept to that one thread."""
+    env = dict(os.environ)
     if env.get("PYTHONPATH"):
         env["PYTHONPATH"] = os.pathsep.join(str(Path(p).resolve())
                                             for p in env["PYTHONPATH"].split(os.pathsep) if p)
-    status = 0
-    for job in jobs:
-        if stopping:
-            break
-        if job_status(job, results_dir) == "done":
-            print(json.dumps({"job": job, "skipped": "result file exists"}), flush=True)
-            continue
-        child[0] = subprocess.Popen([sys.executable, __file__, "--run-job", job,
+    if cpus is not None and len(cpus) == 1:
+        env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} --xla_cpu_multi_thread_eigen=false"
+    return env
+
+
+def run_jobs(jobs: list[str], results_dir: Path, total_steps: int, seeds: int,
+             command: str, workers: int = 1) -> int:
+    """Each job without a result file, in order, each in a fresh process, ``workers`` at
+    a time (more than one: each on its share of the CPUs, ``worker_cpus``);
+    SIGTERM/SIGINT is passed on to the running jobs as SIGTERM (they checkpoint and
+    stop) and no later job starts. Returns 0 when every job ended well."""
+    stopping, running = [], {}  # running: process -> (job, its CPUs)
+
+    def forward(signum, _frame):
+        stopping.append(signum)
+        for proc in running:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, forward)
+    free = worker_cpus(workers) if workers > 1 else [None]
+    pending, status = list(jobs), 0
+    while running or (pending and not stopping):
+        while pending and free and not stopping:
+            job = pending.pop(0)
+            if job_status(job, results_dir) == "done":
+                print(json.dumps({"job": job, "skipped": "result file exists"}), flush=True)
+                continue
+            cpus = free.pop(0)
+            pin = ["--cpus", ",".join(map(str, cpus))] if cpus is not None else []
+            proc = subprocess.Popen([sys.executable, __file__, "--run-job", job,
                                      "--results-dir", str(results_dir), "--total-steps",
                                      str(total_steps), "--seeds", str(seeds),
-                                     "--command", command], env=env)
-        code = child[0].wait()
-        if code != 0:
-            print(json.dumps({"job": job, "exit_status": code}), flush=True)
-            status = status or code
+                                     "--command", command, *pin], env=job_env(cpus))
+            running[proc] = (job, cpus)
+        for proc in [proc for proc in running if proc.poll() is not None]:
+            job, cpus = running.pop(proc)
+            free.append(cpus)
+            if proc.returncode != 0:
+                print(json.dumps({"job": job, "exit_status": proc.returncode}), flush=True)
+                status = status or proc.returncode
+        if running:
+            time.sleep(0.2)
     return status
 
 
@@ -319,6 +354,8 @@ def add_run_options(parser: argparse.ArgumentParser) -> None:
                         help="env steps per job (a smoke test; needs --results-dir)")
     parser.add_argument("--seeds", type=int, default=SEEDS,
                         help="seeds per job (a smoke test; needs --results-dir)")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="jobs at once, each pinned to its share of the CPUs")
 
 
 def checked_results_dir(parser: argparse.ArgumentParser, args) -> tuple[Path, bool]:
@@ -326,6 +363,10 @@ def checked_results_dir(parser: argparse.ArgumentParser, args) -> tuple[Path, bo
     land in the suite's folder."""
     results_dir = args.results_dir.resolve()
     real = results_dir == RESULTS.resolve()
+    try:
+        worker_cpus(args.workers)
+    except ValueError as error:
+        parser.error(str(error))
     if real and (args.total_steps, args.seeds) != (TOTAL_STEPS, SEEDS):
         parser.error("--total-steps and --seeds other than the suite's need a "
                      "--results-dir of their own")
@@ -357,9 +398,12 @@ def main(argv=None) -> int:
                              "suite's folder, else RESULTS_DIR/minatar.md)")
     parser.add_argument("--run-job", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--command", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--cpus", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     results_dir, real = checked_results_dir(parser, args)
     if args.run_job:
+        if args.cpus:  # before JAX starts its backend, which sizes its threads by them
+            os.sched_setaffinity(0, [int(cpu) for cpu in args.cpus.split(",")])
         return run_job(args.run_job, results_dir, args.total_steps, args.seeds,
                        args.command or "")
     if args.list:
@@ -375,7 +419,8 @@ def main(argv=None) -> int:
     for job in jobs:
         split_job(job)
     results_dir.mkdir(parents=True, exist_ok=True)
-    return run_jobs(jobs, results_dir, args.total_steps, args.seeds, command_line(argv))
+    return run_jobs(jobs, results_dir, args.total_steps, args.seeds, command_line(argv),
+                    args.workers)
 
 
 if __name__ == "__main__":

@@ -41,9 +41,8 @@ INTRO = (
     "`rainbow-minatar`'s, at that preset's values; `dqn` and `rainbow` are the MinAtar "
     "suite's own rows. Every job is a suite job: 1M env steps, 3 seeds vmapped in one "
     "program, 32 greedy episodes every 50k env steps, the final return of a seed the mean "
-    "of its last evaluation, IQM and 95% percentile-bootstrap interval over seeds. Wall "
-    "seconds are one job's process, imports and compiling included, summed over resumes. "
-    "Reproduce with `python benchmarks/rainbow.py` (the jobs without a result file), then "
+    "of its last evaluation, IQM and 95% percentile-bootstrap interval over seeds. "
+    f"{minatar_report.WALL_SECONDS} Reproduce with `python benchmarks/rainbow.py` (the jobs without a result file), then "
     "`python benchmarks/rainbow.py --report`.")
 
 
@@ -92,7 +91,7 @@ def main(argv=None) -> int:
         return 0
     results_dir.mkdir(parents=True, exist_ok=True)
     return minatar_suite.run_jobs(jobs, results_dir, args.total_steps, args.seeds,
-                                  minatar_suite.command_line(argv))
+                                  minatar_suite.command_line(argv), args.workers)
 
 
 if __name__ == "__main__":

@@ -26,9 +26,10 @@ def _rows(finals, steps=(50_000, 100_000)):
 
 
 def _write(suite, folder: Path, job: str, preset: str, sticky: float, finals, wall: float,
-           steps=(50_000, 100_000)):
+           steps=(50_000, 100_000), cpus_usable=2):
     header = {"kind": "header", "job": job, "commit": "0123456789abcdef", "command": "cmd",
-              "machine": {"platform": "Linux", "cpu_count": 2, "jax": "0", "device": "cpu"},
+              "machine": {"platform": "Linux", "cpu_count": 2, "cpus_usable": cpus_usable,
+                          "jax": "0", "device": "cpu"},
               "wall_s": wall, "final_step": 100_000,
               "settings": {"preset": preset, "num_eval_episodes": 32, "eval_epsilon": 0.0,
                            "repeat_action_probability": sticky}}
@@ -39,7 +40,7 @@ def test_report_from_hand_made_results(suite, tmp_path):
     _write(suite, tmp_path, "Breakout-MinAtar__dqn", "minatar", 0.1, [1.0, 2.0, 3.0, 100.0],
            1234.0)
     _write(suite, tmp_path, "Breakout-MinAtar__pqn", "pqn-minatar", 0.0, [4.0, 6.0, 8.0],
-           56.0)
+           56.0, cpus_usable=1)  # run beside another job (--workers 2)
     # a peer row with a final return only: one point per seed
     _write(suite, tmp_path, "Breakout-MinAtar__purejaxql", "pqn_minatar.yaml", 0.0,
            [5.0, 7.0, 9.0], 78.0, steps=(100_000,))
@@ -69,6 +70,8 @@ def test_report_from_hand_made_results(suite, tmp_path):
     assert "| pqn | pqn-minatar | 100,000 | 6.00 | [" in page
     assert "| 4 | 1,234 | 0.1 | 0.0 | 32 | 0123456 |" in page
     assert "| rainbow | | | not run yet |" in page
+    assert "- Breakout-MinAtar__dqn: commit 0123456789ab, Linux, 2 CPUs," in page
+    assert "- Breakout-MinAtar__pqn: commit 0123456789ab, Linux, 1 of 2 CPUs," in page
     assert "| purejaxql | pqn_minatar.yaml | 100,000 | 7.00 | [" in page
     assert "| pqn | 2.40 | [" in page
     assert "](figures/minatar_Breakout-MinAtar.png)" in page
@@ -145,6 +148,72 @@ def test_jobs_list_and_refusals(suite, tmp_path, capsys):
     with pytest.raises(SystemExit):  # a smoke run's settings never land in the real folder
         suite.main(["--total-steps", "20000", "--jobs", "Breakout-MinAtar__dqn"])
     assert "--results-dir of their own" in capsys.readouterr().err
+
+
+class _FakeJob:
+    """A job process that ends at its second poll, Asterix's with status 3."""
+
+    started: list = []
+
+    def __init__(self, argv, env):
+        self.argv, self.env, self.returncode, self.polls = argv, env, None, 0
+        self.job = argv[argv.index("--run-job") + 1]
+        self.cpus = argv[argv.index("--cpus") + 1] if "--cpus" in argv else None
+        self.beside = [other.job for other in self.started if other.returncode is None]
+        self.started.append(self)
+
+    def poll(self):
+        self.polls += 1
+        if self.polls >= 2:
+            self.returncode = 3 if self.job.startswith("Asterix") else 0
+        return self.returncode
+
+
+def test_workers_run_jobs_at_once_each_on_its_share_of_the_cpus(suite, tmp_path,
+                                                                  monkeypatch, capsys):
+    monkeypatch.setattr(suite.os, "sched_getaffinity", lambda pid: {0, 1, 2, 3})
+    monkeypatch.setattr(suite.subprocess, "Popen", _FakeJob)
+    monkeypatch.setattr(suite.signal, "signal", lambda *args: None)  # pytest keeps its own
+    monkeypatch.setattr(suite.time, "sleep", lambda seconds: None)
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    _write(suite, tmp_path, "Breakout-MinAtar__dqn", "minatar", 0.1, [1.0], 1.0)
+    jobs = ["Breakout-MinAtar__dqn", "Breakout-MinAtar__pqn", "Asterix-MinAtar__pqn",
+            "Freeway-MinAtar__pqn"]
+    _FakeJob.started = []
+    assert suite.run_jobs(jobs, tmp_path, 1000, 1, "cmd", workers=2) == 3
+    out = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert {"job": "Breakout-MinAtar__dqn", "skipped": "result file exists"} in out
+    assert {"job": "Asterix-MinAtar__pqn", "exit_status": 3} in out
+    first, second, third = _FakeJob.started
+    assert [first.job, second.job, third.job] == jobs[1:]  # in order, the done one skipped
+    assert (first.cpus, second.cpus) == ("0,1", "2,3") and second.beside == [first.job]
+    assert third.cpus in ("0,1", "2,3") and len(third.beside) <= 1  # a freed share
+    assert all("xla_cpu_multi_thread_eigen" not in job.env.get("XLA_FLAGS", "")
+               for job in _FakeJob.started)  # two CPUs a job: XLA's threads kept
+    _FakeJob.started = []
+    assert suite.run_jobs(jobs[1:], tmp_path, 1000, 1, "cmd", workers=4) == 3
+    assert sorted(job.cpus for job in _FakeJob.started) == ["0", "1", "2"]
+    assert all(job.env["XLA_FLAGS"].split() == ["--xla_cpu_multi_thread_eigen=false"]
+               for job in _FakeJob.started)
+    _FakeJob.started = []
+    assert suite.run_jobs(jobs[2:3], tmp_path, 1000, 1, "cmd") == 3  # one at a time
+    assert _FakeJob.started[0].cpus is None  # and unpinned
+
+
+def test_a_job_pins_itself_to_its_cpus_and_too_many_workers_are_refused(suite, tmp_path,
+                                                                         monkeypatch, capsys):
+    pinned = []
+    monkeypatch.setattr(suite.os, "sched_setaffinity", lambda pid, cpus: pinned.append(cpus))
+    monkeypatch.setattr(suite, "run_job", lambda *args: 0)
+    assert suite.main(["--run-job", "Breakout-MinAtar__pqn", "--cpus", "2,3",
+                       "--results-dir", str(tmp_path)]) == 0
+    assert pinned == [[2, 3]]
+    monkeypatch.setattr(suite.os, "sched_getaffinity", lambda pid: {0, 1})
+    for workers in ("3", "0"):
+        with pytest.raises(SystemExit):
+            suite.main(["--workers", workers, "--results-dir", str(tmp_path)])
+        assert f"--workers {workers}: between 1 and this machine's 2 usable CPUs" in \
+            capsys.readouterr().err
 
 
 def test_jobs_resolve_their_presets(suite):
