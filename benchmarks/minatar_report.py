@@ -90,9 +90,10 @@ def summarise(results_dir: Path, games, algos, reference: str = "dqn") -> dict:
             "reference": reference}
 
 
-def figure(game: str, found: dict, path: Path, algos) -> Path:
+def figure(game: str, found: dict, path: Path, algos, published: dict | None = None) -> Path:
     """Evaluation curves of every algorithm on one game: mean over seeds, min-max band;
-    an algorithm keeps its colour (its place in ``algos``) on every game."""
+    an algorithm keeps its colour (its place in ``algos``) on every game. ``published``
+    (see ``write``) adds its value on this game as a black cross."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -121,6 +122,9 @@ def figure(game: str, found: dict, path: Path, algos) -> Path:
                 label=f"{algo}, its own test during training" if peer_curve else label)
         ax.fill_between(steps, values.min(0), values.max(0), color=color, alpha=0.2,
                         linewidth=0)
+    if published and game in published["values"]:
+        ax.plot([published["step"]], [published["values"][game]], "kx", markersize=9,
+                markeredgewidth=2, label=f"{published['label']}, published")
     episodes = {item["header"]["settings"]["num_eval_episodes"] for item in found.values()}
     ax.set_title(game)
     ax.set_xlabel("environment steps")
@@ -161,16 +165,29 @@ def game_table(found: dict, algos) -> list[str]:
     return lines
 
 
+def published_line(game: str, found: dict, published: dict) -> str:
+    """The published value on one game and the rows whose IQM ends below it."""
+    value = published["values"][game]
+    below = [algo for algo, item in found.items() if item["iqm"] < value]
+    verdict = (f"rows ending below it: {', '.join(below)}." if below else
+               "every row here ends above it." if found else "no row has run yet.")
+    return (f"Published at {published['step']:,} env steps: {published['label']}, "
+            f"{value:.1f} ({published['source']}); {verdict}")
+
+
 def markdown(summary: dict, algos, figure_paths: dict, doc: Path,
              findings: dict | None = None, title: str = "MinAtar suite",
-             intro: str = SUITE_INTRO) -> str:
+             intro: str = SUITE_INTRO, published: dict | None = None) -> str:
     """The whole page; ``figure_paths``: game -> PNG written (linked relative to doc);
-    ``findings``: game -> what its table shows, read (Markdown, below its figure)."""
+    ``findings``: game -> what its table shows, read (Markdown, below its figure);
+    ``published``: see ``write``."""
     findings = findings or {}
     reference = summary["reference"]
     out = [f"# {title}", "", intro, ""]
     for game, found in summary["games"].items():
         out += [f"## {game}", "", *game_table(found, algos), ""]
+        if published and game in published["values"]:
+            out += [published_line(game, found, published), ""]
         if game in figure_paths:
             rel = os.path.relpath(figure_paths[game], Path(doc).parent)
             out += [f"![{game}: greedy return against env steps, mean over seeds with "
@@ -214,16 +231,22 @@ def _cpus(host: dict) -> str:
 
 def write(results_dir: Path, doc: Path, figures: Path, games, algos,
           reference: str = "dqn", title: str = "MinAtar suite", intro: str = SUITE_INTRO,
-          name: str = "minatar", findings_dir: Path | None = None) -> dict:
+          name: str = "minatar", findings_dir: Path | None = None,
+          published: dict | None = None) -> dict:
     """Write the page ``doc`` and a PNG per game with results under ``figures``
     (``<name>_<game>.png``); a game's findings (what its results show, and why) are
-    ``<findings_dir>/<game>.md`` (default ``results_dir/findings``)."""
+    ``<findings_dir>/<game>.md`` (default ``results_dir/findings``). ``published``: a
+    figure from the literature per game, {"label", "source", "step", "values": {game:
+    value}}, shown under each table (with the rows that end below it) and in the
+    figures."""
     summary = summarise(results_dir, games, algos, reference)
     notes = Path(findings_dir) if findings_dir else Path(results_dir) / "findings"
     findings = {game: path.read_text() for game in games
                 if (path := notes / f"{game}.md").exists()}
-    paths = {game: figure(game, found, Path(figures) / f"{name}_{game}.png", algos)
+    paths = {game: figure(game, found, Path(figures) / f"{name}_{game}.png", algos,
+                          published)
              for game, found in summary["games"].items() if found}
     Path(doc).parent.mkdir(parents=True, exist_ok=True)
-    Path(doc).write_text(markdown(summary, algos, paths, doc, findings, title, intro))
+    Path(doc).write_text(markdown(summary, algos, paths, doc, findings, title, intro,
+                                  published))
     return summary

@@ -381,12 +381,28 @@ def command_line(argv) -> str:
         [sys.executable, sys.argv[0], *(argv if argv is not None else sys.argv[1:])])
 
 
+# Young & Tian (2019)'s DQN (the ``minatar`` preset's source) at 1M env steps, read from
+# the pixels of their learning-curve figure (``img/learning_curves.gif`` of
+# kenjyoung/MinAtar; MinAtar has no frame skip, so its frames are env steps): the moving
+# average of 100 training episodes (epsilon-greedy, 6 actions, sticky actions 0.1), mean
+# of 30 runs. Not a greedy evaluation, so a greedy final should reach it. Asterix's curve
+# climbs steeply through 1M (5.6 to 8.3 within 50k env steps either side).
+PUBLISHED = {
+    "label": "Young & Tian's DQN", "step": 1_000_000,
+    "source": "Young & Tian 2019, their learning-curve figure in the MinAtar repository, "
+              "read at 1M frames: the moving average of 100 training episodes, "
+              "epsilon-greedy, 30 runs",
+    "values": {"Asterix-MinAtar": 7.0, "Breakout-MinAtar": 9.2, "Freeway-MinAtar": 47.7,
+               "Seaquest-MinAtar": 1.0, "SpaceInvaders-MinAtar": 32.7},
+}
+
+
 def write_report(results_dir: Path = RESULTS, doc: Path = DOC,
                  figures: Path = FIGURES) -> dict:
     """docs/results/minatar.md and one figure per game from the result files; returns
     the summary (``minatar_report.summarise``)."""
     return minatar_report.write(results_dir, doc, figures, GAMES, [*ALGOS, *PEERS],
-                                reference="dqn")
+                                reference="dqn", published=PUBLISHED)
 
 
 def main(argv=None) -> int:

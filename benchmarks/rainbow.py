@@ -62,7 +62,8 @@ def write_report(results_dir: Path, doc: Path, games=GAMES) -> dict:
     return minatar_report.write(results_dir, doc, doc.parent / "figures", games, VARIANTS,
                                 reference="dqn", title="Rainbow's ablation on MinAtar",
                                 intro=INTRO, name="rainbow",
-                                findings_dir=results_dir / "findings" / "rainbow")
+                                findings_dir=results_dir / "findings" / "rainbow",
+                                published=minatar_suite.PUBLISHED)
 
 
 def main(argv=None) -> int:

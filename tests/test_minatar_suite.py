@@ -71,6 +71,11 @@ def test_report_from_hand_made_results(suite, tmp_path):
     assert "| 4 | 1,234 | 0.1 | 0.0 | 32 | 0123456 |" in page
     assert "| rainbow | | | not run yet |" in page
     assert "- Breakout-MinAtar__dqn: commit 0123456789ab, Linux, 2 CPUs," in page
+    # Young & Tian's DQN at 1M on Breakout (9.2): every hand-made row ends below it
+    assert "Published at 1,000,000 env steps: Young & Tian's DQN, 9.2 (" in page
+    assert "; rows ending below it: dqn, pqn, purejaxql.\n" in page
+    assert "Young & Tian's DQN, 32.7 (" in page  # SpaceInvaders, where nothing ran
+    assert page.count("; no row has run yet.") == 4
     assert "- Breakout-MinAtar__pqn: commit 0123456789ab, Linux, 1 of 2 CPUs," in page
     assert "| purejaxql | pqn_minatar.yaml | 100,000 | 7.00 | [" in page
     assert "| pqn | 2.40 | [" in page
