@@ -221,6 +221,27 @@ def test_a_job_pins_itself_to_its_cpus_and_too_many_workers_are_refused(suite, t
             capsys.readouterr().err
 
 
+def test_the_workers_benchmark_times_the_second_half_and_refuses_what_it_cannot(
+        tmp_path, monkeypatch, capsys):
+    bench = load_benchmark("minatar_workers")
+    import qlearn
+
+    def fake_train(out, **settings):  # seed 0 logs every 1,000 env steps, 200 per second
+        rows = [f"{seed},{step},{step / 200}"
+                for step in range(1000, settings["total_steps"] + 1, 1000) for seed in (0, 1)]
+        out.mkdir()
+        (out / "training.csv").write_text("seed,step,wall_s\n" + "\n".join(rows) + "\n")
+
+    monkeypatch.setattr(qlearn, "train", fake_train)
+    assert bench.pace("minatar", 12_000, 3, tmp_path / "a") == pytest.approx(200.0)
+    with pytest.raises(SystemExit, match="--steps 1000 is too short to time"):
+        bench.pace("minatar", 1_000, 3, tmp_path / "b")
+    monkeypatch.setattr(bench.os, "sched_getaffinity", lambda pid: {0, 1})
+    with pytest.raises(SystemExit):
+        bench.main(["--workers", "3"])
+    assert "--workers 3: between 1 and this machine's 2 usable CPUs" in capsys.readouterr().err
+
+
 def test_jobs_resolve_their_presets(suite):
     from qlearn.agents.configs import DQNConfig, PQNConfig
 
