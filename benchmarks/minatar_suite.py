@@ -286,6 +286,18 @@ def worker_cpus(workers: int) -> list[list[int]]:
             for i in range(workers)]
 
 
+def cpus_flag(cpus: list[int] | None) -> list[str]:
+    """The hidden ``--cpus`` argument that pins a job's process (none: not pinned)."""
+    return ["--cpus", ",".join(map(str, cpus))] if cpus is not None else []
+
+
+def pin(cpus: str | None) -> None:
+    """Pin this process to ``--cpus``'s list; called before JAX starts its backend, which
+    sizes its threads by the CPUs it may use."""
+    if cpus:
+        os.sched_setaffinity(0, [int(cpu) for cpu in cpus.split(",")])
+
+
 def job_env(cpus: list[int] | None) -> dict:
     """A job's environment: the qlearn this process would import (PYTHONPATH made
     cwd-proof) and, on a one-CPU share, XLA's Eigen kept to that one thread."""
@@ -323,11 +335,11 @@ def run_jobs(jobs: list[str], results_dir: Path, total_steps: int, seeds: int,
                 print(json.dumps({"job": job, "skipped": "result file exists"}), flush=True)
                 continue
             cpus = free.pop(0)
-            pin = ["--cpus", ",".join(map(str, cpus))] if cpus is not None else []
             proc = subprocess.Popen([sys.executable, __file__, "--run-job", job,
                                      "--results-dir", str(results_dir), "--total-steps",
                                      str(total_steps), "--seeds", str(seeds),
-                                     "--command", command, *pin], env=job_env(cpus))
+                                     "--command", command, *cpus_flag(cpus)],
+                                    env=job_env(cpus))
             running[proc] = (job, cpus)
         for proc in [proc for proc in running if proc.poll() is not None]:
             job, cpus = running.pop(proc)
@@ -418,8 +430,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     results_dir, real = checked_results_dir(parser, args)
     if args.run_job:
-        if args.cpus:  # before JAX starts its backend, which sizes its threads by them
-            os.sched_setaffinity(0, [int(cpu) for cpu in args.cpus.split(",")])
+        pin(args.cpus)
         return run_job(args.run_job, results_dir, args.total_steps, args.seeds,
                        args.command or "")
     if args.list:

@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import os
 import subprocess
 import sys
 import tempfile
@@ -47,9 +46,9 @@ def pace(preset: str, steps: int, seeds: int, out: Path) -> float:
 
 
 def start(preset: str, steps: int, seeds: int, out: Path, cpus: list[int] | None):
-    pin = ["--cpus", ",".join(map(str, cpus))] if cpus is not None else []
     return subprocess.Popen([sys.executable, __file__, "--child", preset, "--steps",
-                             str(steps), "--seeds", str(seeds), "--out", str(out), *pin],
+                             str(steps), "--seeds", str(seeds), "--out", str(out),
+                             *minatar_suite.cpus_flag(cpus)],
                             env=minatar_suite.job_env(cpus), stdout=subprocess.PIPE,
                             text=True)
 
@@ -72,8 +71,7 @@ def main(argv=None) -> int:
     parser.add_argument("--cpus", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child:
-        if args.cpus:
-            os.sched_setaffinity(0, [int(cpu) for cpu in args.cpus.split(",")])
+        minatar_suite.pin(args.cpus)
         print(json.dumps({"pace": pace(args.child, args.steps, args.seeds, args.out)}))
         return 0
     try:

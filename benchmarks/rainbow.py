@@ -42,8 +42,8 @@ INTRO = (
     "suite's own rows. Every job is a suite job: 1M env steps, 3 seeds vmapped in one "
     "program, 32 greedy episodes every 50k env steps, the final return of a seed the mean "
     "of its last evaluation, IQM and 95% percentile-bootstrap interval over seeds. "
-    f"{minatar_report.WALL_SECONDS} Reproduce with `python benchmarks/rainbow.py` (the jobs without a result file), then "
-    "`python benchmarks/rainbow.py --report`.")
+    f"{minatar_report.WALL_SECONDS} Reproduce with `python benchmarks/rainbow.py` (the "
+    "jobs without a result file), then `python benchmarks/rainbow.py --report`.")
 
 
 def split_list(parser: argparse.ArgumentParser, flag: str, value: str, allowed) -> list[str]:

@@ -236,7 +236,7 @@ def test_the_workers_benchmark_times_the_second_half_and_refuses_what_it_cannot(
     assert bench.pace("minatar", 12_000, 3, tmp_path / "a") == pytest.approx(200.0)
     with pytest.raises(SystemExit, match="--steps 1000 is too short to time"):
         bench.pace("minatar", 1_000, 3, tmp_path / "b")
-    monkeypatch.setattr(bench.os, "sched_getaffinity", lambda pid: {0, 1})
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1})
     with pytest.raises(SystemExit):
         bench.main(["--workers", "3"])
     assert "--workers 3: between 1 and this machine's 2 usable CPUs" in capsys.readouterr().err
