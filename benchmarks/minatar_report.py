@@ -130,11 +130,11 @@ def figure(game: str, found: dict, path: Path, algos, published: dict | None = N
     ax.set_xlabel("environment steps")
     ax.xaxis.set_major_formatter(EngFormatter(sep=""))
     ax.set_ylabel(f"greedy return ({'/'.join(map(str, sorted(episodes)))} episodes)")
-    ax.legend(loc="upper left")
+    # below the axes, where it cannot hide a curve or the published point
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2, fontsize="small")
     ax.grid(alpha=0.3)
-    fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
+    fig.savefig(path, dpi=100, bbox_inches="tight")
     plt.close(fig)
     return path
 
