@@ -29,28 +29,28 @@ def test_the_defaults_end_solved():
     assert all(value >= SOLVED for value in ends.values()), ends
 
 
-def _final_evaluations_with_the_env_preset(env_id: str, preset: str, steps: int) -> dict:
-    """Three seeds vmapped with the preset ``--env env_id`` takes: {seed: final eval}."""
-    agent, train = qlearn.api.make_configs(env=env_id, num_seeds=3,
+def _final_evaluation_with_the_env_preset(env_id: str, preset: str, steps: int) -> float:
+    """One seed's final greedy evaluation with the preset ``--env env_id`` takes. One seed,
+    not three: the preset's seed-to-seed spread is the benchmark's to judge (30 seeds), and
+    on this CPU each vmapped seed of the preset's network adds most of a run's time."""
+    agent, train = qlearn.api.make_configs(env=env_id, num_seeds=1,
                                            preset=qlearn.presets.for_env(env_id))
     assert train.preset == preset and train.num_eval_episodes >= 20
     result = qlearn.train(agent, train_config=train, out=None)
     last = max(row["step"] for row in result.metrics)
-    ends = {row["seed"]: row["eval_return_mean"] for row in result.metrics
-            if row["step"] == last}
-    assert last == steps and sorted(ends) == [0, 1, 2]
-    return ends
+    ends = [row["eval_return_mean"] for row in result.metrics if row["step"] == last]
+    assert last == steps and len(ends) == 1
+    return ends[0]
 
 
 @pytest.mark.slow
 def test_acrobot_takes_its_preset_and_ends_learnt():
     # --env Acrobot-v1 takes the acrobot preset (100k env steps, 20 evaluation episodes;
     # benchmarks/defaults.py --env Acrobot-v1: 29 of 30 seeds end >= -80, the RL Zoo's
-    # score, the lowest at -85.3). Three seeds vmapped; each FINAL evaluation must be >= -100
-    # (a random policy scores about -500, the episode cap), with a margin for the
-    # seed-to-seed spread that a 3-seed test cannot judge at -80.
-    ends = _final_evaluations_with_the_env_preset("Acrobot-v1", "acrobot", 100_000)
-    assert all(value >= -100 for value in ends.values()), ends
+    # score, the lowest at -85.3). The FINAL evaluation must be >= -100 (a random policy
+    # scores about -500, the episode cap): a margin below the benchmark's lowest seed.
+    end = _final_evaluation_with_the_env_preset("Acrobot-v1", "acrobot", 100_000)
+    assert end >= -100, end
 
 
 @pytest.mark.slow
@@ -58,10 +58,9 @@ def test_mountaincar_takes_its_preset_and_ends_at_the_flag():
     # --env MountainCar-v0 takes the mountaincar preset (120k env steps, 20 evaluation
     # episodes, epsilon-z-greedy; benchmarks/defaults.py --env MountainCar-v0: 30 of 30
     # seeds end >= -110, the goal set by the RL Zoo's -100.8; a seed that never finds the
-    # flag ends at -200, the episode cap). Three seeds vmapped (90-250 s here): at least
-    # two FINAL evaluations must be >= -110.
-    ends = _final_evaluations_with_the_env_preset("MountainCar-v0", "mountaincar", 120_000)
-    assert sum(value >= -110 for value in ends.values()) >= 2, ends
+    # flag ends at -200, the episode cap). The FINAL evaluation must be >= -110.
+    end = _final_evaluation_with_the_env_preset("MountainCar-v0", "mountaincar", 120_000)
+    assert end >= -110, end
 
 
 @pytest.mark.slow
