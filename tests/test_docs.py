@@ -166,8 +166,10 @@ def page_results(request, tmp_path_factory):
     figures = (["--figures", str(folder / "figures")]
                if "test_every_tutorial_figure_still_draws" in names else [])
     flags = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE}".strip()
+    # Every page runs in this one process, which takes tens of minutes on a loaded 2-core
+    # machine: the limit is there to catch a hang, not to fail a slow machine.
     done = subprocess.run([sys.executable, __file__, *figures, str(out), *map(str, wanted)],
-                          cwd=ROOT, capture_output=True, text=True, timeout=1800,
+                          cwd=ROOT, capture_output=True, text=True, timeout=3600,
                           env={**os.environ, "XLA_FLAGS": flags})
     assert done.returncode == 0, done.stderr[-4000:]
     return json.loads(out.read_text())
