@@ -133,7 +133,7 @@ class HostTrainer(host_state.HostCheckpoints, interfaces.Trainer):
         self.replay = self._make_replay(replay)
         self._act = jax.jit(self._act_impl)
         self._greedy = jax.jit(self.agent.greedy)
-        self._learn = jax.jit(self._learn_impl, donate_argnums=1, static_argnums=(5, 6))
+        self._learn = jax.jit(self._learn_impl, donate_argnums=1, static_argnums=5)
         self.envs = None
         self.eval_envs = None
         self.replay_files = None  # the incremental replay store of a run folder
@@ -158,9 +158,11 @@ class HostTrainer(host_state.HostCheckpoints, interfaces.Trainer):
                     update_target: bool, step=0):
         """Add a window, run its gradient steps (``learn``), update the target if due.
 
-        ``learn`` and ``update_target`` are decided on the host from the step count, so
-        they are static (at most four programs): a ``lax.cond`` around the gradient steps
-        would make XLA copy the whole replay buffer into the conditional at every call.
+        ``learn`` is decided on the host from the step count and is static (two programs):
+        a ``lax.cond`` around the gradient steps would make XLA copy the whole replay
+        buffer into the conditional at every call. ``update_target`` is traced: its
+        ``lax.cond`` holds only the agent's state, and a static flag would compile the
+        gradient steps a second time (most of a short host run's time).
         """
         buffer = self.replay.add_window(buffer, window, hyperparams["gamma"])
         key, learn_key = jax.random.split(key)
@@ -170,8 +172,9 @@ class HostTrainer(host_state.HostCheckpoints, interfaces.Trainer):
                 self.agent, agent_state, buffer, hyperparams,
                 jax.random.split(learn_key, self.sizes.updates_per_iteration),
                 self.replay.sample, step, MAX_UNROLLED_UPDATES)
-        if update_target:
-            agent_state = self.agent.update_target(agent_state, hyperparams)
+        agent_state = jax.lax.cond(update_target,
+                                   lambda a: self.agent.update_target(a, hyperparams),
+                                   lambda a: a, agent_state)
         return agent_state, buffer, key, sums
 
     # ----- the run -----------------------------------------------------------------------
