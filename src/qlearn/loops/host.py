@@ -160,9 +160,9 @@ class HostTrainer(host_state.HostCheckpoints, interfaces.Trainer):
 
         ``learn`` is decided on the host from the step count and is static (two programs):
         a ``lax.cond`` around the gradient steps would make XLA copy the whole replay
-        buffer into the conditional at every call. ``update_target`` is traced: its
-        ``lax.cond`` holds only the agent's state, and a static flag would compile the
-        gradient steps a second time (most of a short host run's time).
+        buffer into the conditional at every call. ``update_target`` is traced
+        (``skeleton.update_target_if``): a static flag would compile the gradient steps
+        twice.
         """
         buffer = self.replay.add_window(buffer, window, hyperparams["gamma"])
         key, learn_key = jax.random.split(key)
@@ -172,9 +172,8 @@ class HostTrainer(host_state.HostCheckpoints, interfaces.Trainer):
                 self.agent, agent_state, buffer, hyperparams,
                 jax.random.split(learn_key, self.sizes.updates_per_iteration),
                 self.replay.sample, step, MAX_UNROLLED_UPDATES)
-        agent_state = jax.lax.cond(update_target,
-                                   lambda a: self.agent.update_target(a, hyperparams),
-                                   lambda a: a, agent_state)
+        agent_state = skeleton.update_target_if(self.agent, agent_state, hyperparams,
+                                                update_target)
         return agent_state, buffer, key, sums
 
     # ----- the run -----------------------------------------------------------------------

@@ -259,9 +259,9 @@ class JaxNativeTrainer(interfaces.Trainer):
                                       lambda _, s: self._vector_step(hyperparams, s), state)
             state = jax.lax.cond(step_after >= self.agent_config.learning_starts,
                                  lambda s: self._learn(hyperparams, s), lambda s: s, state)
-        agent_state = jax.lax.cond(
-            skeleton.crossed(step_before, step_after, self.agent_config.target_update_period),
-            lambda a: self.agent.update_target(a, hyperparams), lambda a: a, state.agent)
+        agent_state = skeleton.update_target_if(
+            self.agent, state.agent, hyperparams,
+            skeleton.crossed(step_before, step_after, self.agent_config.target_update_period))
         return state.replace(agent=agent_state)
 
     def _greedy_rollout(self, params, key, record: bool, hyperparams=None):

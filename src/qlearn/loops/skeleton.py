@@ -198,6 +198,14 @@ def crossed(step_before, step_after, period):
     return step_after // period > step_before // period
 
 
+def update_target_if(agent, agent_state, hyperparams, due):
+    """The agent's target update where ``due`` (a traced bool), its state as it is
+    otherwise: a ``lax.cond`` over the agent's state alone, so one compiled program serves
+    both (the replay buffer stays out of the conditional)."""
+    return jax.lax.cond(due, lambda a: agent.update_target(a, hyperparams), lambda a: a,
+                        agent_state)
+
+
 # ----- the gradient steps -----------------------------------------------------------------
 def gradient_steps(agent, agent_state, hyperparams, inputs, make_batch: Callable,
                    max_unrolled: int = 0):
