@@ -14,6 +14,9 @@ Changes:
 * ``he-normal``: the convolution's and the dense layer's kernels start He-normal (as
   purejaxql's) instead of LeCun-normal (Flax's default, qlearn's); the convolution is
   Flax's ``nn.Conv``, the same function as qlearn's ``PatchConv``.
+* ``time-limit-terminates``: the game's time limit ends an episode as a termination (no
+  bootstrap), as in training loops on the old gymnax API, whose one ``done`` flag
+  stood for both; qlearn's targets bootstrap through a truncation.
 
 Several changes apply together (``--change input-255 he-normal``: purejaxql's network;
 the folder is named ``input-255+he-normal``). ``--set FIELD=VALUE`` changes a field of the
@@ -66,14 +69,41 @@ def network(changes: list[str]) -> type:
     return Changed
 
 
+def time_limit_terminates(make):
+    """``make`` (gymnax_modules.make) with each env's time limit made a termination: the
+    same game, whose ``terminated`` is also true where ``truncated`` is."""
+    import jax.numpy as jnp
+
+    def changed(env_id: str):
+        env, params = make(env_id)
+
+        class Ended(type(env)):
+            def step_env(self, key, state, action, params):
+                obs, state, reward, terminated, info = super().step_env(key, state, action,
+                                                                        params)
+                return (obs, state, reward,
+                        jnp.logical_or(terminated, self.is_truncated(state, params)), info)
+
+        env.__class__ = Ended
+        return env, params
+
+    return changed
+
+
+NETWORK_CHANGES = ("input-255", "he-normal")
+CHANGES = (*NETWORK_CHANGES, "time-limit-terminates")
+
+
 def apply(changes: list[str]) -> None:
-    """Every MinAtar CNN built from here on is ``network(changes)``."""
+    """Every MinAtar CNN built from here on is ``network(changes)`` (if a network change is
+    among them), every gymnax env is made with ``time_limit_terminates`` (if asked)."""
+    from qlearn.envs import gymnax_modules
     from qlearn.networks import catalog
 
-    catalog.MinAtarQNetwork = network(changes)
-
-
-CHANGES = ("input-255", "he-normal")
+    if any(change in NETWORK_CHANGES for change in changes):
+        catalog.MinAtarQNetwork = network(changes)
+    if "time-limit-terminates" in changes:
+        gymnax_modules.make = time_limit_terminates(gymnax_modules.make)
 
 
 def field_value(text: str):
@@ -100,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--change", nargs="+", default=[], choices=CHANGES,
-                        help="network changes")
+                        help="network or env changes")
     parser.add_argument("--set", nargs="+", default=[], metavar="FIELD=VALUE",
                         help="agent config fields changed (e.g. train_period=4)")
     parser.add_argument("--jobs", nargs="+", required=True,
@@ -112,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
     changes = [c for c in CHANGES if c in args.change]
     if changes:
         # qlearn's program cache finds a traced program by the configs and qlearn's
-        # source files, not by a class swapped in at run time: a changed network neither
+        # source files, not by a class swapped in at run time: a changed run neither
         # reads nor writes it (nor JAX's compilation cache, which the same folder holds)
         os.environ["QLEARN_CACHE_DIR"] = ""
     for job in args.jobs:  # an unknown job or field: one line, before anything trains

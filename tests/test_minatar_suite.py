@@ -293,6 +293,36 @@ def test_the_input_255_diagnosis_changes_only_the_networks_input(monkeypatch, ca
     assert not jnp.allclose(scaled.apply(params, obs), plain.apply(params, obs), atol=1e-3)
 
 
+def test_the_time_limit_diagnosis_makes_the_limit_a_termination_and_nothing_else(monkeypatch):
+    """time-limit-terminates: Freeway (which never terminates on its own) ends at its time
+    limit as a termination; before it, and in every observation and reward, the same game;
+    no network is swapped."""
+    import jax
+
+    from qlearn.envs import gymnax_modules
+    from qlearn.networks import catalog
+
+    diagnose = load_benchmark("minatar_diagnose")
+    monkeypatch.setattr(gymnax_modules, "make", gymnax_modules.make)  # restored after
+    monkeypatch.setattr(catalog, "MinAtarQNetwork", catalog.MinAtarQNetwork)
+    plain_env, params = gymnax_modules.make("Freeway-MinAtar")
+    network = catalog.MinAtarQNetwork
+    diagnose.apply(["time-limit-terminates"])
+    assert catalog.MinAtarQNetwork is network
+    ended_env, _ = gymnax_modules.make("Freeway-MinAtar")
+    params = params.replace(max_steps_in_episode=3)
+    key = jax.random.PRNGKey(0)
+    plain_state = ended_state = plain_env.reset(key, params)[1]
+    for t in range(1, 4):
+        key, step_key = jax.random.split(key)
+        plain = plain_env.step(step_key, plain_state, 1, params)
+        ended = ended_env.step(step_key, ended_state, 1, params)
+        plain_state, ended_state = plain[1], ended[1]
+        assert (plain[0] == ended[0]).all() and plain[2] == ended[2]
+        assert bool(plain[4]) == bool(ended[4]) == (t == 3)  # truncated at the limit
+        assert not plain[3] and bool(ended[3]) == (t == 3)   # terminated: only the changed
+
+
 def test_the_he_normal_diagnosis_is_the_same_function_with_other_initial_weights():
     """he-normal: nn.Conv and nn.Dense with He-normal kernels, the same function as qlearn's
     network given the same weights; its initial kernels are sqrt(2) times LeCun's spread."""
