@@ -259,6 +259,36 @@ def test_loss_jit_and_vmap_parity(kappa):
 
 
 @pytest.mark.edge
+@pytest.mark.parametrize("backend", ["cpu", "gpu"])
+def test_batched_losses_match_each_example_in_either_layout(monkeypatch, backend):
+    # quantile_huber_losses takes the examples one at a time on a CPU and as one block
+    # elsewhere; both give each example's loss and its gradient, under an outer vmap (the
+    # seeds) and with kappa traced, at QR-DQN's 200 x 200 quantiles.
+    monkeypatch.setattr(jax, "default_backend", lambda: backend)
+    keys = jax.random.split(jax.random.PRNGKey(11), 3)
+    pred = jax.random.normal(keys[0], (2, 5, 200))
+    target = 3.0 * jax.random.normal(keys[1], (2, 5, 200))
+    taus = jnp.broadcast_to(quantile.midpoints(200), (2, 5, 200))
+
+    def mean_loss(p, t, u, kappa):
+        return jnp.mean(quantile.quantile_huber_losses(p, t, u, kappa))
+
+    for kappa in (0.0, 1.0):
+        losses = jax.jit(jax.vmap(quantile.quantile_huber_losses, in_axes=(0, 0, 0, None)))(
+            pred, target, taus, kappa)
+        expected = [[_reference_loss(pred[s, b], target[s, b], taus[s, b], kappa)
+                     for b in range(5)] for s in range(2)]
+        np.testing.assert_allclose(losses, expected, rtol=1e-5)
+        grads = jax.jit(jax.vmap(jax.grad(mean_loss), in_axes=(0, 0, 0, None)))(
+            pred, target, taus, kappa)
+        by_example = jax.vmap(jax.vmap(jax.grad(quantile.quantile_huber_loss),
+                                       in_axes=(0, 0, 0, None)), in_axes=(0, 0, 0, None))(
+            pred, target, taus, kappa)
+        np.testing.assert_allclose(grads, by_example / 5, rtol=1e-5, atol=1e-9)
+        assert float(jnp.max(jnp.abs(grads))) > 0
+
+
+@pytest.mark.edge
 def test_iqn_shapes_sampled_fractions_and_unequal_sample_counts():
     # IQN: N = 64 sampled fractions for the online quantiles, N' = 32 target samples
     key_tau, key_pred, key_target = jax.random.split(jax.random.PRNGKey(3), 3)

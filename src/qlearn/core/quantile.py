@@ -77,7 +77,10 @@ def quantile_huber_loss(pred, target, taus, kappa=1.0):
     docstring for how this compares with rlax and Dopamine). The same loss serves QR-DQN
     (taus = ``midpoints(N)``) and IQN (taus sampled, N and N' free).
 
-    Gradients do not flow into ``target`` (it is stopped here); they flow into ``pred``.
+    Gradients do not flow into ``target`` or ``taus``; they flow into ``pred``, as the
+    analytic d loss / d pred_i = -mean_j |tau_i - 1{u_ij < 0}| clip(u_ij / kappa, -1, 1),
+    computed in the same pass over the [N, N'] errors as the loss (``_loss_and_gradient``)
+    instead of by differentiating through them.
 
     Args:
       pred: [N] quantile values theta_i(s_0, a_0) of the online network.
@@ -87,18 +90,55 @@ def quantile_huber_loss(pred, target, taus, kappa=1.0):
     Returns:
       scalar loss.
     """
-    target = jax.lax.stop_gradient(target)
+    return _quantile_huber_loss(pred, target, taus, jnp.asarray(kappa, jnp.result_type(pred)))
+
+
+def quantile_huber_losses(pred, target, taus, kappa=1.0):
+    """``quantile_huber_loss`` of each example of a batch: pred [B, N], target [B, N'],
+    taus [B, N] -> [B].
+
+    On a CPU the examples go through one at a time (``jax.lax.map``), so that each one's
+    [N, N'] errors stay in the cache: a whole [B, N, N'] block of QR-DQN's 200 x 200
+    quantiles is several megabytes, and computing it at once is about ten times slower
+    there (``benchmarks/quantile_loss.py``). Elsewhere the batch is one block (``vmap``).
+    """
+    def one(example):
+        return quantile_huber_loss(*example, kappa)
+
+    examples = (pred, target, taus)
+    if jax.default_backend() == "cpu":
+        return jax.lax.map(one, examples)
+    return jax.vmap(one)(examples)
+
+
+def _loss_and_gradient(pred, target, taus, kappa):
+    """The loss of ``quantile_huber_loss`` and its gradient [N] with respect to pred."""
     errors = target[None, :] - pred[:, None]  # u_ij: [N, N']
     abs_errors = jnp.abs(errors)
     # L_kappa(u) / kappa = 0.5 min(|u|, kappa)^2 / kappa + (|u| - min(|u|, kappa)): the
     # Huber loss over kappa, written so that kappa = 0 is exactly |u| (the quadratic part
-    # is then 0 over a positive floor, not 0 / 0) and its gradient is not doubled at
-    # |u| = kappa.
+    # is then 0 over a positive floor, not 0 / 0); its derivative in u is
+    # clip(u / kappa, -1, 1), sign(u) for kappa = 0.
     quadratic = jnp.minimum(abs_errors, kappa)
-    floor = jnp.finfo(abs_errors.dtype).tiny
-    huber = 0.5 * jnp.square(quadratic) / jnp.maximum(kappa, floor) + (abs_errors - quadratic)
+    scale = jnp.maximum(kappa, jnp.finfo(abs_errors.dtype).tiny)
+    huber = 0.5 * jnp.square(quadratic) / scale + (abs_errors - quadratic)
     weight = jnp.abs(taus[:, None] - (errors < 0).astype(errors.dtype))
-    return jnp.sum(jnp.mean(weight * huber, axis=-1))
+    loss = jnp.sum(jnp.mean(weight * huber, axis=-1))
+    gradient = -jnp.mean(weight * jnp.clip(errors / scale, -1.0, 1.0), axis=-1)
+    return loss, gradient
+
+
+@jax.custom_vjp
+def _quantile_huber_loss(pred, target, taus, kappa):
+    return _loss_and_gradient(pred, target, taus, kappa)[0]
+
+
+def _backward(gradient, cotangent):
+    return cotangent * gradient, None, None, None
+
+
+# forward: the loss and, kept for the backward pass, its gradient
+_quantile_huber_loss.defvjp(_loss_and_gradient, _backward)
 
 
 def n_step_target(r_t, discount_t, quantiles_t, continues_t):

@@ -161,8 +161,7 @@ class QuantileHead(ScalarHead):
         actions' quantiles [B, N] against the target quantiles y [B, N']."""
         taken = _taken(out, actions)
         taus = self._fractions_of(fractions, taken.shape[0])
-        errors = jax.vmap(quantile.quantile_huber_loss, in_axes=(0, 0, 0, None))(
-            taken, y, taus, hyperparams["kappa"])
+        errors = quantile.quantile_huber_losses(taken, y, taus, hyperparams["kappa"])
         return _weighted_mean(errors, weights), errors
 
     def target_means(self, y, hyperparams=None):
