@@ -21,8 +21,9 @@ from qlearn.diagnostics.statistics import bootstrap_interval, iqm
 WALL_SECONDS = (
     "Wall seconds are one job's process, imports and compiling included, summed over "
     "resumes, on the CPUs listed for it under Machines and commands (a job run beside "
-    "others with `--workers` had its own share of them; wall seconds are comparable "
-    "between rows on the same CPUs).")
+    "others with `--workers` had its own share of them). The jobs ran over many "
+    "sittings, not all on one host: wall seconds are comparable between rows with the "
+    "same platform, CPU and share of CPUs there.")
 
 SUITE_INTRO = (
     "Five MinAtar games (gymnax ids) x algorithms, each at its preset's settings "
@@ -215,7 +216,9 @@ def markdown(summary: dict, algos, figure_paths: dict, doc: Path,
             host = header.get("machine", {})
             out.append(f"- {header['job']}: commit {header.get('commit', '')[:12]}"
                        f"{' (uncommitted changes)' if header.get('dirty') else ''}, "
-                       f"{host.get('platform', '?')}, {_cpus(host)}, "
+                       f"{host.get('platform', '?')}, "
+                       f"{host['cpu_model'] + ', ' if host.get('cpu_model') else ''}"
+                       f"{_cpus(host)}, "
                        f"jax {host.get('jax', '?')} on {host.get('device', '?')}; "
                        f"`{header.get('command', '')}`")
     missing = summary["missing"]

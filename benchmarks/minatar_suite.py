@@ -151,6 +151,21 @@ def _git(*args: str) -> str:
         return ""
 
 
+def cpu_model() -> str:
+    """The CPU's model and cache size (Linux's /proc/cpuinfo; else what ``platform``
+    knows): hosts of one kind of cloud machine differ, and wall seconds with them."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return platform.processor()
+    fields: dict = {}
+    for line in lines:
+        key, _, value = line.partition(":")
+        fields.setdefault(key.strip(), value.strip())
+    cache = fields.get("cache size")
+    return ", ".join(filter(None, [fields.get("model name"), cache and f"cache {cache}"]))
+
+
 def machine() -> dict:
     """The machine a job ran on (JAX imported), and where qlearn was imported from."""
     import jax
@@ -158,7 +173,8 @@ def machine() -> dict:
     import qlearn
 
     device = jax.devices()[0]
-    return {"platform": platform.platform(), "python": platform.python_version(),
+    return {"platform": platform.platform(), "cpu_model": cpu_model(),
+            "python": platform.python_version(),
             "cpu_count": os.cpu_count(), "cpus_usable": len(os.sched_getaffinity(0)),
             "xla_flags": os.environ.get("XLA_FLAGS", ""),
             "jax": jax.__version__, "jax_backend": jax.default_backend(),

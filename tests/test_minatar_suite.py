@@ -26,10 +26,11 @@ def _rows(finals, steps=(50_000, 100_000)):
 
 
 def _write(suite, folder: Path, job: str, preset: str, sticky: float, finals, wall: float,
-           steps=(50_000, 100_000), cpus_usable=2):
+           steps=(50_000, 100_000), cpus_usable=2, cpu_model=None):
     header = {"kind": "header", "job": job, "commit": "0123456789abcdef", "command": "cmd",
               "machine": {"platform": "Linux", "cpu_count": 2, "cpus_usable": cpus_usable,
-                          "jax": "0", "device": "cpu"},
+                          "jax": "0", "device": "cpu",
+                          **({"cpu_model": cpu_model} if cpu_model else {})},
               "wall_s": wall, "final_step": 100_000,
               "settings": {"preset": preset, "num_eval_episodes": 32, "eval_epsilon": 0.0,
                            "repeat_action_probability": sticky}}
@@ -40,7 +41,7 @@ def test_report_from_hand_made_results(suite, tmp_path):
     _write(suite, tmp_path, "Breakout-MinAtar__dqn", "minatar", 0.1, [1.0, 2.0, 3.0, 100.0],
            1234.0)
     _write(suite, tmp_path, "Breakout-MinAtar__pqn", "pqn-minatar", 0.0, [4.0, 6.0, 8.0],
-           56.0, cpus_usable=1)  # run beside another job (--workers 2)
+           56.0, cpus_usable=1, cpu_model="EPYC, cache 1024 KB")  # beside another job
     # a peer row with a final return only: one point per seed
     _write(suite, tmp_path, "Breakout-MinAtar__purejaxql", "pqn_minatar.yaml", 0.0,
            [5.0, 7.0, 9.0], 78.0, steps=(100_000,))
@@ -76,7 +77,8 @@ def test_report_from_hand_made_results(suite, tmp_path):
     assert "; rows ending below it: dqn, pqn, purejaxql.\n" in page
     assert "Young & Tian's DQN, 32.7 (" in page  # SpaceInvaders, where nothing ran
     assert page.count("; no row has run yet.") == 4
-    assert "- Breakout-MinAtar__pqn: commit 0123456789ab, Linux, 1 of 2 CPUs," in page
+    assert "- Breakout-MinAtar__pqn: commit 0123456789ab, Linux, EPYC, cache 1024 KB, " \
+        "1 of 2 CPUs," in page
     assert "| purejaxql | pqn_minatar.yaml | 100,000 | 7.00 | [" in page
     assert "| pqn | 2.40 | [" in page
     assert "](figures/minatar_Breakout-MinAtar.png)" in page
