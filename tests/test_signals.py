@@ -38,6 +38,25 @@ def test_a_chunk_holds_the_iterations_that_fit_its_target_time():
     assert skeleton.next_chunk(qlearn.TrainConfig(total_steps=1000, eval_period=500,
                                                   checkpoint_period=1000), 8, 96, 20) == \
         (96, 1, False)  # ends at 104, the first iteration boundary past 100
+    config = qlearn.TrainConfig(total_steps=1000, eval_period=500, checkpoint_period=1000)
+    assert skeleton.next_chunk(config, 8, 0, 20_000, stop_at=100) == (0, 13, False)
+    assert skeleton.next_chunk(config, 8, 200, 20_000, stop_at=100) == (200, 38, True)
+
+
+def test_a_paced_run_measures_its_pace_again_once_learning_starts(tmp_path, monkeypatch):
+    calls = []
+    real = jax_native.JaxNativeTrainer.run_chunk
+
+    def counted(self, state, hyperparams, plan):
+        calls.append(plan)
+        return real(self, state, hyperparams, plan)
+
+    monkeypatch.setattr(jax_native.JaxNativeTrainer, "run_chunk", counted)
+    monkeypatch.setattr(skeleton, "CHUNK_SECONDS", 1e6)  # any pace fills a whole chunk
+    qlearn.train(AGENT, out=None, **{**TRAIN, "total_steps": 200})
+    # one iteration (4 env steps) to time, up to learning_starts (100), one iteration to
+    # time the learning pace, then on to the evaluation at 200
+    assert calls == [(0, 1, False), (4, 24, False), (100, 1, False), (104, 24, True)]
 
 
 def test_chunks_of_one_iteration_compute_the_same_bits(finished, tmp_path, monkeypatch):

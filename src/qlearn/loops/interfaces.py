@@ -194,18 +194,22 @@ class Trainer(abc.ABC):
         elif not self.resumable:
             raise ValueError(f"{type(self).__name__} cannot continue from a saved state")
         # a paced run's first chunk is one iteration: its time (compile included) sizes
-        # the next, so a signal never waits for a long first chunk
-        history, limit = [], self.sizes.iteration_steps if self.paced else None
+        # the next, so a signal never waits for a long first chunk. Learning changes the
+        # pace, so a chunk also ends where it starts and the next is one iteration again.
+        one = self.sizes.iteration_steps
+        starts = getattr(self.agent_config, "learning_starts", 0) if self.paced else 0
+        history, limit = [], one if self.paced else None
         step = int(np.asarray(jax.device_get(self.view(state).step))[0])
         while step < self.train_config.total_steps:
-            plan = next_chunk(self.train_config, self.sizes.iteration_steps, step, limit)
+            plan = next_chunk(self.train_config, one, step, limit, stop_at=starts)
             began = time.perf_counter()
             state, metrics = self.run_chunk(state, hyperparams, plan)
+            end = plan[0] + plan[1] * one
             if self.paced:
-                limit = chunk_limit(self.sizes.iteration_steps, plan[1],
-                                    time.perf_counter() - began)
+                limit = one if step < starts <= end else chunk_limit(
+                    one, plan[1], time.perf_counter() - began)
             history.append(metrics)
             if on_chunk is not None:
                 on_chunk(state, metrics)
-            step = plan[0] + plan[1] * self.sizes.iteration_steps  # the plan's end
+            step = end
         return state, history

@@ -167,13 +167,16 @@ def chunk_plans(train_config, iteration_steps: int, step: int,
 
 
 def next_chunk(train_config, iteration_steps: int, step: int,
-               max_chunk_steps: int | None = None) -> tuple[int, int, bool]:
+               max_chunk_steps: int | None = None,
+               stop_at: int = 0) -> tuple[int, int, bool]:
     """The first of ``chunk_plans(train_config, iteration_steps, step, max_chunk_steps)``
-    (``step`` before total_steps)."""
+    (``step`` before total_steps), ending by the first iteration boundary at or past
+    ``stop_at`` too where that is still ahead."""
     c, size = train_config, iteration_steps
     max_chunk_steps = MAX_CHUNK_STEPS if max_chunk_steps is None else max_chunk_steps
     end = min([(step // period + 1) * period for period in (
-        c.eval_period, c.checkpoint_period, max_chunk_steps)] + [c.total_steps])
+        c.eval_period, c.checkpoint_period, max_chunk_steps)] + [c.total_steps] +
+        ([stop_at] if stop_at > step else []))
     new_step = -(-end // size) * size
     evaluate = new_step // c.eval_period > step // c.eval_period or new_step >= c.total_steps
     return step, (new_step - step) // size, evaluate
