@@ -135,7 +135,8 @@ OTHER_CANDIDATES = {
     # IQN's defaults take lr 2.5e-3; candidate 1 is DQN's 5e-3, its first defaults
     "iqn": [dict(), dict(learning_rate=5e-3), dict(num_tau_samples=32,
                                                    num_tau_prime_samples=32),
-            dict(target_update_period=400)],
+            dict(target_update_period=400),
+            dict(num_quantile_samples=32)],  # K: the paper's fractions for acting
 }
 TASKS = {
     "CartPole-v1": dict(base=BEFORE, candidates=CARTPOLE, seeds=20, steps=100_000,

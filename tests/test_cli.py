@@ -36,6 +36,7 @@ BAD_INPUT = [
     (["--multi-step-correction", "retrace2"],
      "--multi-step-correction='retrace2': allowed: none, importance_sampling, tree_backup"),
     (["--td-lambda", "1.5"], "--td-lambda=1.5: must be in [0, 1]"),
+    (["--optimizer", "sgd"], "--optimizer='sgd': allowed: adam, radam, rmsprop"),
     (["--max-importance-ratio", "0"], "--max-importance-ratio=0.0: must be > 0"),
     (["--n-step", "10", "--buffer-size", "150"],
      "--buffer-size=150: must be >= num_envs * n_step (16 * 10)"),

@@ -1,5 +1,7 @@
 """Tier 3: probe environments with known Q-values; truncation bootstraps, termination does not."""
 
+import dataclasses
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -62,3 +64,12 @@ def test_termination_does_not_bootstrap():
     # The same rewards, but the episode terminates after 5 steps: Q = 1 / (1 - 0.8 gamma).
     q = _q("Probe-Terminate5", [[0.0]], total_steps=20_000)
     assert q[0, 0] == pytest.approx(1.0 / (1.0 - 0.8 * GAMMA), rel=0.05)
+
+
+@pytest.mark.parametrize("optimizer, learning_rate, eps", [("rmsprop", 1e-3, 0.01),
+                                                           ("radam", 3e-3, 1e-8)])
+def test_two_step_discounting_with_each_other_optimizer(optimizer, learning_rate, eps):
+    config = dataclasses.replace(PROBE_CONFIG, optimizer=optimizer,
+                                 learning_rate=learning_rate, adam_eps=eps)
+    q = _q("Probe-TwoStep", [[1.0, 0.0], [0.0, 1.0]], config=config)
+    np.testing.assert_allclose(q[:, 0], [GAMMA, 1.0], atol=0.05)

@@ -69,6 +69,28 @@ def test_the_current_step_size_follows_the_linear_decay():
 
 
 @pytest.mark.unit
+def test_rmsprop_is_the_centered_form_with_eps_outside_the_root():
+    from qlearn.agents import optimizers
+
+    hp = {"learning_rate": jnp.float32(0.1), "adam_eps": jnp.float32(0.01),
+          "max_grad_norm": jnp.float32(np.inf)}
+    optimizer = optimizers.make(hp, "rmsprop")
+    params = jnp.array([1.0, -2.0])
+    state = optimizer.init(params)
+    for gradient in ([0.5, 1.0], [-0.2, 3.0]):
+        updates, state = optimizer.update(jnp.array(gradient), state, params)
+        params = params + updates
+    # by hand: mean 0.05 g (step 1), 0.95 m + 0.05 g; mean square likewise of g^2;
+    # step 0.1 g / (sqrt(mean square - mean^2) + 0.01)
+    m1, v1 = 0.05 * np.array([0.5, 1.0]), 0.05 * np.array([0.25, 1.0])
+    x = np.array([1.0, -2.0]) - 0.1 * np.array([0.5, 1.0]) / (np.sqrt(v1 - m1 ** 2) + 0.01)
+    m2 = 0.95 * m1 + 0.05 * np.array([-0.2, 3.0])
+    v2 = 0.95 * v1 + 0.05 * np.array([0.04, 9.0])
+    x = x - 0.1 * np.array([-0.2, 3.0]) / (np.sqrt(v2 - m2 ** 2) + 0.01)
+    np.testing.assert_allclose(np.asarray(params), x, rtol=1e-6)
+
+
+@pytest.mark.unit
 def test_a_chunks_training_metrics_are_its_own_updates():
     from qlearn.loops import skeleton
 

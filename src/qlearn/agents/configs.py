@@ -17,7 +17,7 @@ from qlearn.errors import (check_bools, check_choices, check_ints,
                            check_positive, check_unit_interval, is_number, require)
 from qlearn.networks.choices import NETWORKS, check_norm
 
-OPTIMIZERS = ("adam", "radam")
+OPTIMIZERS = ("adam", "radam", "rmsprop")
 
 
 @dataclass(frozen=True)
@@ -37,10 +37,12 @@ class DQNConfig:
         or the MinAtar CNN, as PQN's network).
       network: "mlp" (hidden_sizes, on flattened observations), "minatar_cnn" (Young &
         Tian 2019) or "nature_cnn" (Mnih et al. 2015); see ``qlearn.networks.catalog``.
-      learning_rate: Adam step size (> 0).
+      learning_rate: the optimiser's step size (> 0).
       learning_rate_decay: decay the step size linearly to 0 over the run's gradient
         steps (the run's length is fixed when it starts; a longer run is a new run).
-      adam_eps: Adam's epsilon (> 0).
+      optimizer: "adam", "radam" or "rmsprop" (centered, as the DQN papers' and Young &
+        Tian's MinAtar agents; see ``qlearn.agents.optimizers``).
+      adam_eps: the optimiser's epsilon (> 0).
       gamma: discount factor in [0, 1].
       batch_size: transitions per gradient step (>= 1).
       buffer_size: replay capacity in transitions (>= batch_size).
@@ -113,6 +115,7 @@ class DQNConfig:
     norm: str = "layer_norm"
     learning_rate: float = 5e-3
     learning_rate_decay: bool = True
+    optimizer: str = "adam"
     adam_eps: float = 1e-8
     gamma: float = 0.99
     batch_size: int = 128
@@ -156,6 +159,7 @@ class DQNConfig:
         check_ints(self, ("n_step",))
         check_ints(self, ("ez_max_duration",), highest=10_000)  # one logit per duration
         check_ints(self, ("num_atoms",), lowest=2)
+        check_choices(self, {"optimizer": OPTIMIZERS})
         check_bools(self, ("double_q", "learning_rate_decay", "dueling", "prioritized_replay",
                            "distributional", "noisy_nets"))
         problem = check_norm(self.network, self.norm)
@@ -276,7 +280,7 @@ class PQNConfig:
         averages, which acting, the targets and evaluation use) or "none".
       learning_rate: the optimiser's step size (> 0).
       learning_rate_decay: decay the step size linearly to 0 over the run's updates.
-      optimizer: "radam" (purejaxql's) or "adam".
+      optimizer: "radam" (purejaxql's), "adam" or "rmsprop" (as DQNConfig's).
       adam_eps: the optimiser's epsilon (> 0).
       max_grad_norm: global-norm gradient clipping threshold (> 0; inf disables).
       gamma: discount factor in [0, 1].

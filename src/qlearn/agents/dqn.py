@@ -81,9 +81,11 @@ class DQN:
         return self.config.noisy_nets or self.head.sampled
 
     def optimizer(self, hyperparams) -> optax.GradientTransformation:
-        """Clipping, Adam and the (constant or linearly decaying) traced step size."""
+        """Clipping, the config's optimiser and the (constant or linearly decaying) traced
+        step size."""
         decay = self.config.learning_rate_decay and self.total_updates is not None
-        return optimizers.make(hyperparams, "adam", decay, self.total_updates or 1)
+        return optimizers.make(hyperparams, self.config.optimizer, decay,
+                               self.total_updates or 1)
 
     def init(self, key, example_obs, hyperparams) -> DQNState:
         """Fresh parameters (target = online) and optimiser state. example_obs: one obs."""

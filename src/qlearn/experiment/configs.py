@@ -112,10 +112,25 @@ def configs_from_dict(data: dict, run_dir: Path, env=None) -> tuple[Any, TrainCo
 
 def comparable(config: dict | None) -> dict | None:
     """A config as JSON would give it back, without the library version (any version may
-    resume a checkpoint of the same format)."""
+    resume a checkpoint of the same format), an agent field added since it was written
+    filled in with its default (which is how the older version ran)."""
     if config is None:
         return None
-    return {k: v for k, v in json.loads(json.dumps(config)).items() if k != "qlearn_version"}
+    data = {k: v for k, v in json.loads(json.dumps(config)).items() if k != "qlearn_version"}
+    if isinstance(data.get("agent"), dict):
+        data["agent"] = {**_agent_defaults(data.get("algo")), **data["agent"]}
+    return data
+
+
+def _agent_defaults(algo) -> dict:
+    """The algorithm's config fields that have defaults, as JSON gives them back ({} for
+    a name this version does not know)."""
+    try:
+        cls = config_class(algo)
+    except ConfigError:
+        return {}
+    return json.loads(json.dumps({f.name: f.default for f in dataclasses.fields(cls)
+                                  if f.default is not dataclasses.MISSING}))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -201,7 +201,7 @@ class TensorBoardTracker(Tracker):
     def _write(self, rows, columns, prefix):
         for row in rows:
             for name in columns:
-                if not math.isnan(row[name]):
+                if math.isfinite(row[name]):  # a diverged loss is the error's to report
                     self._writers[row["seed"]].add_scalar(prefix + name, row[name], row["step"])
         for writer in self._writers:
             writer.flush()

@@ -29,6 +29,7 @@ import jax
 import numpy as np
 from flax import struct
 
+from qlearn.agents.algorithms import algorithm_of
 from qlearn.agents.registry import traced_hyperparams
 from qlearn.loops.skeleton import (Bookkeeping, IterationSizes, chunk_limit, chunk_plans,
                                    final_step, iteration_sizes, next_chunk)
@@ -197,7 +198,8 @@ class Trainer(abc.ABC):
         # the next, so a signal never waits for a long first chunk. Learning changes the
         # pace, so a chunk also ends where it starts and the next is one iteration again.
         one = self.sizes.iteration_steps
-        starts = getattr(self.agent_config, "learning_starts", 0) if self.paced else 0
+        starts = self.agent_config.learning_starts if self.paced and algorithm_of(
+            self.agent_config).replay else 0
         history, limit = [], one if self.paced else None
         step = int(np.asarray(jax.device_get(self.view(state).step))[0])
         while step < self.train_config.total_steps:
