@@ -106,8 +106,9 @@ class Algorithm:
 # DQN's fields by the part of the algorithm they set (QR-DQN and IQN share them).
 DQN_HELP_GROUPS = {
     "network": ("hidden_sizes", "network", "norm"),
-    "optimisation": ("learning_rate", "learning_rate_decay", "optimizer", "adam_eps", "max_grad_norm",
-                     "loss", "gamma", "batch_size", "train_period", "num_gradient_steps"),
+    "optimisation": ("learning_rate", "learning_rate_decay", "optimizer", "adam_eps",
+                     "max_grad_norm", "loss", "gamma", "batch_size", "train_period",
+                     "num_gradient_steps"),
     "replay": ("buffer_size", "learning_starts"),
     "target network": ("target_update_period", "tau", "double_q"),
     "exploration": ("exploration", "epsilon_start", "epsilon_end", "epsilon_decay_steps",
