@@ -136,7 +136,8 @@ OTHER_CANDIDATES = {
     "iqn": [dict(), dict(learning_rate=5e-3), dict(num_tau_samples=32,
                                                    num_tau_prime_samples=32),
             dict(target_update_period=400),
-            dict(num_quantile_samples=32)],  # K: the paper's fractions for acting
+            dict(num_quantile_samples=32),  # K: the paper's fractions for acting
+            dict(learning_rate=1.25e-3)],
 }
 TASKS = {
     "CartPole-v1": dict(base=BEFORE, candidates=CARTPOLE, seeds=20, steps=100_000,

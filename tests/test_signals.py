@@ -43,15 +43,21 @@ def test_a_chunk_holds_the_iterations_that_fit_its_target_time():
     assert skeleton.next_chunk(config, 8, 200, 20_000, stop_at=100) == (200, 38, True)
 
 
-def test_a_paced_run_measures_its_pace_again_once_learning_starts(tmp_path, monkeypatch):
-    calls = []
+@pytest.fixture
+def calls(monkeypatch):
+    """The plans of every chunk the JAX-native loop runs in the test."""
+    plans = []
     real = jax_native.JaxNativeTrainer.run_chunk
 
     def counted(self, state, hyperparams, plan):
-        calls.append(plan)
+        plans.append(plan)
         return real(self, state, hyperparams, plan)
 
     monkeypatch.setattr(jax_native.JaxNativeTrainer, "run_chunk", counted)
+    return plans
+
+
+def test_a_paced_run_measures_its_pace_again_once_learning_starts(calls, monkeypatch):
     monkeypatch.setattr(skeleton, "CHUNK_SECONDS", 1e6)  # any pace fills a whole chunk
     qlearn.train(AGENT, out=None, **{**TRAIN, "total_steps": 200})
     # one iteration (4 env steps) to time, up to learning_starts (100), one iteration to
@@ -59,15 +65,8 @@ def test_a_paced_run_measures_its_pace_again_once_learning_starts(tmp_path, monk
     assert calls == [(0, 1, False), (4, 24, False), (100, 1, False), (104, 24, True)]
 
 
-def test_chunks_of_one_iteration_compute_the_same_bits(finished, tmp_path, monkeypatch):
-    calls = []
-    real = jax_native.JaxNativeTrainer.run_chunk
-
-    def counted(self, state, hyperparams, plan):
-        calls.append(plan)
-        return real(self, state, hyperparams, plan)
-
-    monkeypatch.setattr(jax_native.JaxNativeTrainer, "run_chunk", counted)
+def test_chunks_of_one_iteration_compute_the_same_bits(finished, calls, tmp_path,
+                                                        monkeypatch):
     monkeypatch.setattr(skeleton, "CHUNK_SECONDS", 0.0)  # every chunk one iteration
     short = qlearn.train(AGENT, out=tmp_path / "short", tensorboard=False, **TRAIN)
     assert len(calls) == TRAIN["total_steps"] // TRAIN["num_envs"]
