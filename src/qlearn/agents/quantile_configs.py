@@ -50,8 +50,9 @@ class IQNConfig(DQNConfig):
     fractions and N' sampled target fractions; actions maximise the mean of K sampled
     quantiles, distorted by the risk measure (risk-neutral by default). C51's fields and
     ``loss`` are unused. The defaults are DQN's CartPole defaults with half its step
-    size (2.5e-3: 19 of 20 seeds end solved, against 18 with 5e-3; benchmarks/defaults.py
-    --algo iqn) and fewer fractions (N = N' = 16, K = 8; the loss's cost grows with
+    size (2.5e-3: 18 of 20 seeds end solved, short of the 19 goal, and no other
+    candidate of benchmarks/defaults.py --algo iqn does better on two seed sets) and
+    fewer fractions (N = N' = 16, K = 8; the loss's cost grows with
     N x N' and every forward pass with the fractions' count); the MinAtar and Atari
     presets take the paper's 64, 64, 32.
 
