@@ -124,20 +124,29 @@ MOUNTAINCAR = [
     dict(ZOO_MOUNTAINCAR, train_period=4, n_step=5, exploration="ez_greedy"),
     dict(ZOO_MOUNTAINCAR, train_period=4, n_step=3, exploration="ez_greedy"),
 ]
+# IQN's defaults: lr 2.5e-3 and a Polyak target (tau 0.1 after each update, one per 16
+# env steps). Candidates 1-6 change its earlier defaults, which copied the target every
+# 200 env steps (candidate 7); candidate 1 is also DQN's step size, its first defaults.
+IQN_HARD_COPY = dict(target_update_period=200, tau=1.0)
+IQN_CANDIDATES = [
+    dict(), dict(IQN_HARD_COPY, learning_rate=5e-3),
+    dict(IQN_HARD_COPY, num_tau_samples=32, num_tau_prime_samples=32),
+    dict(IQN_HARD_COPY, target_update_period=400),
+    dict(IQN_HARD_COPY, num_quantile_samples=32),  # K: the paper's fractions for acting
+    dict(IQN_HARD_COPY, learning_rate=1.25e-3),
+    dict(IQN_HARD_COPY, buffer_size=50_000),  # a longer memory
+    dict(IQN_HARD_COPY),
+    dict(target_update_period=16, tau=0.05),  # a slower Polyak target
+]
 # The other algorithms' CartPole candidates: changes to their config classes' defaults
-# (QR-DQN and IQN: DQN's CartPole defaults, IQN with N = N' = 16, K = 8 fractions; PQN:
-# purejaxql's pqn_cartpole.yaml, with its row's run settings, 32 envs and 500k env
-# steps). Candidate 0 is the defaults themselves.
+# (QR-DQN: DQN's CartPole defaults; IQN: above; PQN: purejaxql's pqn_cartpole.yaml, with
+# its row's run settings, 32 envs and 500k env steps). Candidate 0 is the defaults
+# themselves.
 OTHER_CANDIDATES = {
     "pqn": [dict(), dict(learning_rate=2.5e-4), dict(epsilon_end=0.05)],
     "qr_dqn": [dict(), dict(learning_rate=2.5e-3), dict(num_quantiles=21),
                dict(target_update_period=400)],
-    # IQN's defaults take lr 2.5e-3; candidate 1 is DQN's 5e-3, its first defaults
-    "iqn": [dict(), dict(learning_rate=5e-3), dict(num_tau_samples=32,
-                                                   num_tau_prime_samples=32),
-            dict(target_update_period=400),
-            dict(num_quantile_samples=32),  # K: the paper's fractions for acting
-            dict(learning_rate=1.25e-3)],
+    "iqn": IQN_CANDIDATES,
 }
 TASKS = {
     "CartPole-v1": dict(base=BEFORE, candidates=CARTPOLE, seeds=20, steps=100_000,

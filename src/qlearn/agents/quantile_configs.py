@@ -50,14 +50,17 @@ class IQNConfig(DQNConfig):
     fractions and N' sampled target fractions; actions maximise the mean of K sampled
     quantiles, distorted by the risk measure (risk-neutral by default). C51's fields and
     ``loss`` are unused. The defaults are DQN's CartPole defaults with half its step
-    size (2.5e-3: 18 of 20 seeds end solved, short of the 19 goal, and no other
-    candidate of benchmarks/defaults.py --algo iqn does better on two seed sets) and
-    fewer fractions (N = N' = 16, K = 8; the loss's cost grows with
-    N x N' and every forward pass with the fractions' count); the MinAtar and Atari
-    presets take the paper's 64, 64, 32.
+    size (2.5e-3), a Polyak-averaged target (tau 0.1 after every update, one per 16 env
+    steps with 16 envs) for DQN's copy every 200 env steps, and fewer fractions (N = N'
+    = 16, K = 8; the loss's cost grows with N x N' and every forward pass with the
+    fractions' count). With the hard copy IQN's seeds more often fell away from a solved
+    policy late in the run (benchmarks/defaults.py --algo iqn has both); the MinAtar and
+    Atari presets take the paper's 64, 64, 32 and Dopamine's hard copies.
 
     Attributes:
       learning_rate: Adam step size (> 0), half of DQN's default.
+      target_update_period: env steps between target updates (>= 1): every update.
+      tau: the Polyak step of each target update, in (0, 1].
       num_tau_samples: N, online fractions per loss term (>= 1; the paper's 64).
       num_tau_prime_samples: N', target fractions per loss term (>= 1; the paper's 64).
       num_quantile_samples: K, fractions for acting and the double-Q selection (>= 1;
@@ -73,6 +76,8 @@ class IQNConfig(DQNConfig):
     """
 
     learning_rate: float = 2.5e-3
+    target_update_period: int = 16
+    tau: float = 0.1
     num_tau_samples: int = 16
     num_tau_prime_samples: int = 16
     num_quantile_samples: int = 8
