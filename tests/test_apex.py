@@ -221,9 +221,10 @@ def _probe_run(config, total_steps=4_000, eval_period=None, config_class=dqn.DQN
                **agent_options):
     """An Ape-X run on the two-step probe. Built directly: make_configs knows env ids
     only; the env here is a factory."""
+    # a hard copy every 100 env steps, whatever the config class's default target
     agent = config_class(gamma=PROBE_GAMMA, hidden_sizes=(16,), batch_size=32,
                          learning_starts=200, train_period=2, target_update_period=100,
-                         **agent_options)
+                         tau=1.0, **agent_options)
     train = qlearn.TrainConfig(env="TwoStepProbe", loop="host", num_envs=4,
                                total_steps=total_steps,
                                eval_period=eval_period or total_steps // 2,
