@@ -243,6 +243,10 @@ def run_job(job: str, results_dir: Path, total_steps: int, seeds: int, command: 
     agent_config, train_config = resolve(game, algo, total_steps, seeds, options)
     run_dir = results_dir / "runs" / job
     host = machine()
+    # The code that trains is the checkout as this process starts: a commit made while
+    # the job runs must not be credited with its result.
+    commit = _git("rev-parse", "HEAD")
+    dirty = bool(_git("status", "--porcelain", "--untracked-files=no"))
 
     def on_chunk(rows):
         returns = [round(r["eval_return_mean"], 3) for r in rows]
@@ -270,8 +274,7 @@ def run_job(job: str, results_dir: Path, total_steps: int, seeds: int, command: 
                           "checkpoint": str(stopped.checkpoint)}), flush=True)
         return 128 + stopped.signum
     header = {"kind": "header", "job": job, "game": game, "algo": algo,
-              "commit": _git("rev-parse", "HEAD"),
-              "dirty": bool(_git("status", "--porcelain", "--untracked-files=no")),
+              "commit": commit, "dirty": dirty,
               "command": command, "machine": {**host, "load_avg_end":
                                               round(os.getloadavg()[0], 2)},
               "wall_s": max(r["wall_s"] for r in rows), "resumed": resumed and not finished,
