@@ -51,9 +51,9 @@ class IQNConfig(DQNConfig):
     quantiles, distorted by the risk measure (risk-neutral by default). C51's fields and
     ``loss`` are unused. The defaults are DQN's CartPole defaults with half its step
     size (2.5e-3), a Polyak-averaged target (tau 0.1 after every update, one per 16 env
-    steps with 16 envs) for DQN's copy every 200 env steps, and fewer fractions (N = N'
-    = 16, K = 8; the loss's cost grows with N x N' and every forward pass with the
-    fractions' count). With the hard copy IQN's seeds more often fell away from a solved
+    steps with 16 envs) in place of DQN's copy every 200 env steps, and fewer fractions
+    (N = N' = 16, K = 8; the loss's cost grows with N x N' and every forward pass with
+    the fractions' count). With the hard copy IQN's seeds more often fell away from a solved
     policy late in the run (benchmarks/defaults.py --algo iqn has both); the MinAtar and
     Atari presets take the paper's 64, 64, 32 and Dopamine's hard copies.
 
